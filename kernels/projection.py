@@ -1,0 +1,120 @@
+"""Projection of isotropic 3D Gaussians to screen space, and its backward pass.
+
+Paper: mu2D = K (E mu) / d, r2D = f r / d with d = (E mu)_z. With fx != fy the screen-space
+Gaussian is axis aligned with standard deviations (fx r / d, fy r / d).
+"""
+import warp as wp
+
+TILE_SIZE = wp.constant(16)
+
+
+@wp.kernel
+def project_gaussians(
+    means: wp.array(dtype=wp.vec3),  # [N]
+    log_radii: wp.array(dtype=float),  # [N]
+    opacity_logits: wp.array(dtype=float),  # [N]
+    w2c: wp.array(dtype=wp.mat44),  # [1]
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_y: int,
+    near: float,
+    min_alpha: float,
+    # outputs
+    xy: wp.array(dtype=wp.vec2),  # [N] screen-space centre (pixel units, pixel centres at integers)
+    sigma: wp.array(dtype=wp.vec2),  # [N] screen-space std (x, y)
+    depth: wp.array(dtype=float),  # [N] camera z
+    opacity: wp.array(dtype=float),  # [N] sigmoid(logit)
+    tile_rect: wp.array(dtype=wp.vec4i),  # [N] tiles [x0, y0, x1, y1)
+    tile_count: wp.array(dtype=wp.int32),  # [N]
+):
+    i = wp.tid()
+    E = w2c[0]
+    p = wp.transform_point(E, means[i])
+    z = p[2]
+    o = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
+    opacity[i] = o
+    depth[i] = z
+    tile_count[i] = 0
+    tile_rect[i] = wp.vec4i(0, 0, 0, 0)
+    if z < near or o <= min_alpha:
+        return
+    r = wp.exp(log_radii[i])
+    inv_z = 1.0 / z
+    u = fx * p[0] * inv_z + cx
+    v = fy * p[1] * inv_z + cy
+    sx = fx * r * inv_z
+    sy = fy * r * inv_z
+    xy[i] = wp.vec2(u, v)
+    sigma[i] = wp.vec2(sx, sy)
+    # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.
+    ext = wp.sqrt(2.0 * wp.log(o / min_alpha))
+    ts = float(TILE_SIZE)
+    # Clamp in float before int conversion: near-plane Gaussians project to huge coordinates.
+    fx0 = wp.clamp(wp.floor((u - sx * ext) / ts), 0.0, float(tiles_x))
+    fx1 = wp.clamp(wp.floor((u + sx * ext) / ts) + 1.0, 0.0, float(tiles_x))
+    fy0 = wp.clamp(wp.floor((v - sy * ext) / ts), 0.0, float(tiles_y))
+    fy1 = wp.clamp(wp.floor((v + sy * ext) / ts) + 1.0, 0.0, float(tiles_y))
+    x0 = int(fx0)
+    x1 = int(fx1)
+    y0 = int(fy0)
+    y1 = int(fy1)
+    if x1 <= x0 or y1 <= y0:
+        return
+    tile_rect[i] = wp.vec4i(x0, y0, x1, y1)
+    tile_count[i] = (x1 - x0) * (y1 - y0)
+
+
+@wp.kernel
+def project_gaussians_backward(
+    means: wp.array(dtype=wp.vec3),  # [N]
+    log_radii: wp.array(dtype=float),  # [N]
+    opacity: wp.array(dtype=float),  # [N] sigmoid(logit) from the forward pass
+    tile_count: wp.array(dtype=wp.int32),  # [N]
+    w2c: wp.array(dtype=wp.mat44),  # [1]
+    fx: float,
+    fy: float,
+    grad_xy: wp.array(dtype=wp.vec2),  # [N]
+    grad_sigma: wp.array(dtype=wp.vec2),  # [N]
+    grad_depth: wp.array(dtype=float),  # [N]
+    grad_opacity: wp.array(dtype=float),  # [N] d loss / d opacity
+    want_pose: int,
+    # outputs (accumulated)
+    grad_means: wp.array(dtype=wp.vec3),  # [N]
+    grad_log_radii: wp.array(dtype=float),  # [N]
+    grad_opacity_logits: wp.array(dtype=float),  # [N]
+    grad_w2c: wp.array(dtype=wp.mat44),  # [1]
+):
+    i = wp.tid()
+    if tile_count[i] == 0:
+        return  # culled: it reached no pixel, so every gradient is zero
+    E = w2c[0]
+    mu = means[i]
+    p = wp.transform_point(E, mu)
+    z = p[2]
+    inv_z = 1.0 / z
+    r = wp.exp(log_radii[i])
+    g_uv = grad_xy[i]
+    g_s = grad_sigma[i]
+    # u = fx x / z + cx, v = fy y / z + cy, sx = fx r / z, sy = fy r / z, depth = z
+    gpx = g_uv[0] * fx * inv_z
+    gpy = g_uv[1] * fy * inv_z
+    gpz = grad_depth[i] - inv_z * inv_z * (g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1] + (g_s[0] * fx + g_s[1] * fy) * r)
+    gp = wp.vec3(gpx, gpy, gpz)
+    R = wp.mat33(E[0, 0], E[0, 1], E[0, 2], E[1, 0], E[1, 1], E[1, 2], E[2, 0], E[2, 1], E[2, 2])
+    grad_means[i] = grad_means[i] + wp.transpose(R) * gp
+    grad_log_radii[i] = grad_log_radii[i] + (g_s[0] * fx + g_s[1] * fy) * inv_z * r
+    o = opacity[i]
+    grad_opacity_logits[i] = grad_opacity_logits[i] + grad_opacity[i] * o * (1.0 - o)
+    if want_pose != 0:
+        g = wp.mat44(
+            gpx * mu[0], gpx * mu[1], gpx * mu[2], gpx,
+            gpy * mu[0], gpy * mu[1], gpy * mu[2], gpy,
+            gpz * mu[0], gpz * mu[1], gpz * mu[2], gpz,
+            0.0, 0.0, 0.0, 0.0,
+        )
+        wp.atomic_add(grad_w2c, 0, g)

@@ -1,0 +1,173 @@
+"""Front-to-back alpha compositing over tiles, forward and explicit backward.
+
+One thread per pixel; a block of 256 threads is one 16x16 tile, so the threads of a block read
+the same Gaussians. Colour and the C feature channels travel together as one vector of 3 + C
+floats: C is fixed when the kernels are built (``make_rasterize_kernels(C)``).
+
+Forward, per pixel, over the tile's Gaussians sorted by depth:
+    alpha_i = min(alpha_max, o_i exp(-((x-u_i)^2/sx_i^2 + (y-v_i)^2/sy_i^2) / 2)); skip if < min_alpha
+    stop before the Gaussian that would bring T below t_eps
+    C = sum_i alpha_i T_i c_i, D = sum_i alpha_i T_i d_i, A = 1 - T_final.
+Backward walks the same Gaussians in reverse from the last one used and recovers
+T_i = T_{i+1} / (1 - alpha_i) from the final transmittance, so nothing per Gaussian-pixel pair
+is stored.
+"""
+import functools
+
+import warp as wp
+
+from .projection import TILE_SIZE
+
+
+@functools.lru_cache(maxsize=None)
+def make_rasterize_kernels(num_channels: int):
+    """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``."""
+    vecF = wp.types.vector(length=num_channels, dtype=wp.float32)
+
+    @wp.kernel(module="unique")
+    def rasterize_forward(
+        tile_start: wp.array(dtype=wp.int32),  # [tiles]
+        tile_end: wp.array(dtype=wp.int32),  # [tiles]
+        sorted_ids: wp.array(dtype=wp.int32),  # [M]
+        xy: wp.array(dtype=wp.vec2),  # [N]
+        sigma: wp.array(dtype=wp.vec2),  # [N]
+        depth: wp.array(dtype=float),  # [N]
+        opacity: wp.array(dtype=float),  # [N]
+        values: wp.array(dtype=vecF),  # [N] colour + features
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: float,
+        alpha_max: float,
+        t_eps: float,
+        # outputs, [H * W]
+        out_values: wp.array(dtype=vecF),
+        out_depth: wp.array(dtype=float),
+        out_depth_sq: wp.array(dtype=float),
+        out_transmittance: wp.array(dtype=float),
+        out_last: wp.array(dtype=wp.int32),
+    ):
+        tid = wp.tid()
+        tile = tid // (TILE_SIZE * TILE_SIZE)
+        local = tid - tile * (TILE_SIZE * TILE_SIZE)
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        px = tx * TILE_SIZE + local % TILE_SIZE
+        py = ty * TILE_SIZE + local // TILE_SIZE
+        if px >= width or py >= height:
+            return
+        pix = py * width + px
+        fpx = float(px)
+        fpy = float(py)
+        T = float(1.0)
+        acc = vecF()
+        acc_d = float(0.0)
+        acc_d2 = float(0.0)
+        start = tile_start[tile]
+        end = tile_end[tile]
+        last = start
+        for k in range(start, end):
+            g = sorted_ids[k]
+            c = xy[g]
+            s = sigma[g]
+            dx = (fpx - c[0]) / s[0]
+            dy = (fpy - c[1]) / s[1]
+            a = wp.min(alpha_max, opacity[g] * wp.exp(-0.5 * (dx * dx + dy * dy)))
+            if a < min_alpha:
+                continue
+            T_next = T * (1.0 - a)
+            if T_next < t_eps:
+                break
+            w = a * T
+            acc = acc + w * values[g]
+            d = depth[g]
+            acc_d += w * d
+            acc_d2 += w * d * d
+            T = T_next
+            last = k + 1
+        out_values[pix] = acc
+        out_depth[pix] = acc_d
+        out_depth_sq[pix] = acc_d2
+        out_transmittance[pix] = T
+        out_last[pix] = last
+
+    @wp.kernel(module="unique")
+    def rasterize_backward(
+        tile_start: wp.array(dtype=wp.int32),
+        sorted_ids: wp.array(dtype=wp.int32),
+        xy: wp.array(dtype=wp.vec2),
+        sigma: wp.array(dtype=wp.vec2),
+        depth: wp.array(dtype=float),
+        opacity: wp.array(dtype=float),
+        values: wp.array(dtype=vecF),
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: float,
+        alpha_max: float,
+        out_transmittance: wp.array(dtype=float),  # [H * W] final T
+        out_last: wp.array(dtype=wp.int32),  # [H * W] one past the last Gaussian used
+        grad_values: wp.array(dtype=vecF),  # [H * W] d loss / d (colour, features)
+        grad_depth_img: wp.array(dtype=float),  # [H * W]
+        grad_alpha_img: wp.array(dtype=float),  # [H * W] d loss / d silhouette
+        # outputs, [N], accumulated with atomics
+        grad_xy: wp.array(dtype=wp.vec2),
+        grad_sigma: wp.array(dtype=wp.vec2),
+        grad_depth: wp.array(dtype=float),
+        grad_opacity: wp.array(dtype=float),
+        grad_vals: wp.array(dtype=vecF),
+    ):
+        tid = wp.tid()
+        tile = tid // (TILE_SIZE * TILE_SIZE)
+        local = tid - tile * (TILE_SIZE * TILE_SIZE)
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        px = tx * TILE_SIZE + local % TILE_SIZE
+        py = ty * TILE_SIZE + local // TILE_SIZE
+        if px >= width or py >= height:
+            return
+        pix = py * width + px
+        fpx = float(px)
+        fpy = float(py)
+        T_final = out_transmittance[pix]
+        T = T_final
+        gC = grad_values[pix]
+        gD = grad_depth_img[pix]
+        gA = grad_alpha_img[pix]
+        behind = vecF()  # sum over later Gaussians of w_j c_j
+        behind_d = float(0.0)
+        start = tile_start[tile]
+        k = out_last[pix] - 1
+        while k >= start:
+            g = sorted_ids[k]
+            k -= 1
+            c = xy[g]
+            s = sigma[g]
+            dx = (fpx - c[0]) / s[0]
+            dy = (fpy - c[1]) / s[1]
+            gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
+            o = opacity[g]
+            a_raw = o * gauss
+            a = wp.min(alpha_max, a_raw)
+            if a < min_alpha:
+                continue
+            one_minus = 1.0 - a
+            T = T / one_minus  # transmittance in front of this Gaussian
+            w = a * T
+            val = values[g]
+            d = depth[g]
+            wp.atomic_add(grad_vals, g, w * gC)
+            wp.atomic_add(grad_depth, g, w * gD)
+            # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
+            g_a = wp.dot(T * val - behind / one_minus, gC) + (T * d - behind_d / one_minus) * gD
+            g_a += gA * T_final / one_minus
+            behind = behind + w * val
+            behind_d += w * d
+            if a_raw > alpha_max:
+                continue  # clamped: alpha does not depend on the Gaussian here
+            wp.atomic_add(grad_opacity, g, g_a * gauss)
+            g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
+            wp.atomic_add(grad_xy, g, wp.vec2(g_q * dx / s[0], g_q * dy / s[1]))
+            wp.atomic_add(grad_sigma, g, wp.vec2(g_q * dx * dx / s[0], g_q * dy * dy / s[1]))
+
+    return vecF, rasterize_forward, rasterize_backward

@@ -1,0 +1,391 @@
+"""The differentiable renderer: PyTorch and wp.Tape fronts of the Warp kernels in kernels/.
+
+``render(gmap_or_params, w2c, intrinsics)`` returns colour, depth, silhouette, feature channels,
+final transmittance and the depth second moment in one pass. Gradients flow to means, log radii,
+opacity logits, colours, features and the world-to-camera pose, either through
+``torch.autograd`` (``RasterizeFunction``) or through a ``wp.Tape`` (``rasterize_warp``); both
+run the same explicit backward kernels.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from stamics_warp.camera import Intrinsics
+from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
+from stamics_warp.kernels.binning import emit_tile_keys, tile_ranges_from_keys
+from stamics_warp.kernels.projection import TILE_SIZE, project_gaussians, project_gaussians_backward
+from stamics_warp.kernels.rasterize import make_rasterize_kernels
+
+_TILE = int(TILE_SIZE)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Constants of the compositing rule (the PyTorch reference uses the same ones).
+
+    Attributes:
+        near: Gaussians whose camera depth is below this (metres) are culled.
+        min_alpha: a Gaussian contributes to a pixel only where its alpha reaches this.
+        alpha_max: alpha is clamped here so that transmittance stays invertible in the backward.
+        t_eps: compositing stops before the Gaussian that would bring transmittance below this.
+        check_inputs: validate shapes, devices and finiteness (one host sync); the SLAM loop
+            turns it off inside its optimisation loops after checking once.
+    """
+
+    near: float = 0.01
+    min_alpha: float = 1.0 / 255.0
+    alpha_max: float = 0.99
+    t_eps: float = 1e-4
+    check_inputs: bool = True
+
+
+@dataclass
+class RenderOutput:
+    """Per-pixel results of one render.
+
+    Attributes:
+        color: [H, W, 3] composited colour (no background added).
+        depth: [H, W] composited depth sum_i w_i d_i (not normalised by the silhouette).
+        silhouette: [H, W] accumulated alpha, 1 - final transmittance.
+        features: [H, W, C] composited feature channels.
+        depth_sq: [H, W] sum_i w_i d_i^2 (forward only), for depth variance.
+    """
+
+    color: torch.Tensor
+    depth: torch.Tensor
+    silhouette: torch.Tensor
+    features: torch.Tensor
+    depth_sq: torch.Tensor
+
+    @property
+    def transmittance(self) -> torch.Tensor:
+        return 1.0 - self.silhouette
+
+    @property
+    def depth_variance(self) -> torch.Tensor:
+        """[H, W] variance of depth along the ray, from the normalised first and second moments."""
+        sil = self.silhouette.detach().clamp_min(1e-6)
+        mean = self.depth.detach() / sil
+        return (self.depth_sq / sil - mean * mean).clamp_min(0.0)
+
+
+def warp_device(device: torch.device) -> str:
+    """Warp's name for a torch device."""
+    if device.type == "cuda":
+        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+    if device.type == "cpu":
+        return "cpu"
+    raise ValueError(f"unsupported device {device}: the renderer runs on 'cpu' and 'cuda'")
+
+
+# --------------------------------------------------------------------------------------------
+# the Warp-level core, shared by the torch and Tape fronts
+# --------------------------------------------------------------------------------------------
+class RasterState:
+    """Forward results and the intermediates the backward needs, as Warp arrays."""
+
+    def __init__(self, intrinsics: Intrinsics, settings: RenderSettings, num_channels: int, device: str):
+        self.intrinsics = intrinsics
+        self.settings = settings
+        self.num_channels = num_channels
+        self.device = device
+        self.tiles_x = (intrinsics.width + _TILE - 1) // _TILE
+        self.tiles_y = (intrinsics.height + _TILE - 1) // _TILE
+        self.num_intersections = 0
+
+
+def _zeros(shape, dtype, device):
+    return wp.zeros(shape, dtype=dtype, device=device)
+
+
+def raster_forward(
+    means: wp.array,  # [N] vec3
+    log_radii: wp.array,  # [N]
+    opacity_logits: wp.array,  # [N]
+    values: wp.array,  # [N] vecF (colour + features)
+    w2c: wp.array,  # [1] mat44
+    intrinsics: Intrinsics,
+    settings: RenderSettings,
+    outputs_require_grad: bool = False,
+) -> RasterState:
+    """Project, bin, sort and composite. Returns the state holding outputs and intermediates."""
+    device = str(means.device)
+    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_)
+    st = RasterState(intrinsics, settings, values.dtype._length_, device)
+    st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
+    n = means.shape[0]
+    K = intrinsics
+    st.xy = _zeros(n, wp.vec2, device)
+    st.sigma = _zeros(n, wp.vec2, device)
+    st.depth = _zeros(n, float, device)
+    st.opacity = _zeros(n, float, device)
+    st.tile_rect = _zeros(n, wp.vec4i, device)
+    st.tile_count = _zeros(n, wp.int32, device)
+    if n > 0:
+        wp.launch(
+            project_gaussians, dim=n,
+            inputs=[means, log_radii, opacity_logits, w2c, K.fx, K.fy, K.cx, K.cy, K.width, K.height,
+                    st.tiles_x, st.tiles_y, settings.near, settings.min_alpha],
+            outputs=[st.xy, st.sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
+            device=device, record_tape=False,
+        )
+        inclusive = _zeros(n, wp.int32, device)
+        wp.utils.array_scan(st.tile_count, inclusive, inclusive=True)
+        total = int(inclusive[n - 1 : n].numpy()[0])  # the one host sync: buffer sizes depend on it
+        offsets = _zeros(n, wp.int32, device)
+        wp.utils.array_scan(st.tile_count, offsets, inclusive=False)
+    else:
+        total = 0
+    num_tiles = st.tiles_x * st.tiles_y
+    st.tile_start = _zeros(num_tiles, wp.int32, device)
+    st.tile_end = _zeros(num_tiles, wp.int32, device)
+    st.sorted_ids = _zeros(max(2 * total, 1), wp.int32, device)
+    st.num_intersections = total
+    if total > 0:
+        keys = _zeros(2 * total, wp.int64, device)
+        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, offsets, st.tiles_x],
+                  outputs=[keys, st.sorted_ids], device=device, record_tape=False)
+        tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
+        wp.utils.radix_sort_pairs(keys, st.sorted_ids, total, 0, 32 + tile_bits)
+        wp.launch(tile_ranges_from_keys, dim=total, inputs=[keys, total], outputs=[st.tile_start, st.tile_end],
+                  device=device, record_tape=False)
+    p = K.width * K.height
+    st.out_values = wp.zeros(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
+    st.out_depth = wp.zeros(p, dtype=float, device=device, requires_grad=outputs_require_grad)
+    st.out_depth_sq = _zeros(p, float, device)
+    st.out_transmittance = _zeros(p, float, device)
+    st.out_last = _zeros(p, wp.int32, device)
+    wp.launch(
+        fwd, dim=num_tiles * _TILE * _TILE,
+        inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, values,
+                K.width, K.height, st.tiles_x, settings.min_alpha, settings.alpha_max, settings.t_eps],
+        outputs=[st.out_values, st.out_depth, st.out_depth_sq, st.out_transmittance, st.out_last],
+        device=device, block_dim=_TILE * _TILE, record_tape=False,
+    )
+    return st
+
+
+def raster_backward(
+    st: RasterState,
+    grad_values: wp.array,  # [P] vecF
+    grad_depth: wp.array,  # [P]
+    grad_alpha: wp.array,  # [P]
+    want_pose: bool,
+) -> dict[str, wp.array]:
+    """Gradients of the loss with respect to every input, given output gradients."""
+    device = st.device
+    vecF, _, bwd = make_rasterize_kernels(st.num_channels)
+    n = st.means.shape[0]
+    K = st.intrinsics
+    g_xy = _zeros(n, wp.vec2, device)
+    g_sigma = _zeros(n, wp.vec2, device)
+    g_depth = _zeros(n, float, device)
+    g_opacity = _zeros(n, float, device)
+    out = {
+        "values": _zeros(n, vecF, device),
+        "means": _zeros(n, wp.vec3, device),
+        "log_radii": _zeros(n, float, device),
+        "opacity_logits": _zeros(n, float, device),
+        "w2c": _zeros(1, wp.mat44, device),
+    }
+    if n == 0 or st.num_intersections == 0:
+        return out
+    num_tiles = st.tiles_x * st.tiles_y
+    wp.launch(
+        bwd, dim=num_tiles * _TILE * _TILE,
+        inputs=[st.tile_start, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, st.values,
+                K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
+                st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
+        outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
+        device=device, block_dim=_TILE * _TILE, record_tape=False,
+    )
+    wp.launch(
+        project_gaussians_backward, dim=n,
+        inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,
+                g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
+        outputs=[out["means"], out["log_radii"], out["opacity_logits"], out["w2c"]],
+        device=device, record_tape=False,
+    )
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# the wp.Tape front
+# --------------------------------------------------------------------------------------------
+def rasterize_warp(
+    means: wp.array,
+    log_radii: wp.array,
+    opacity_logits: wp.array,
+    values: wp.array,
+    w2c: wp.array,
+    intrinsics: Intrinsics,
+    settings: RenderSettings = RenderSettings(),
+    tape: wp.Tape | None = None,
+) -> dict[str, wp.array]:
+    """Render from Warp arrays; with ``tape``, register the explicit backward on it.
+
+    Args:
+        means: [N] wp.vec3; log_radii, opacity_logits: [N] float; values: [N] vector of 3 + C
+        (colour then features); w2c: [1] wp.mat44. Inputs with ``requires_grad`` receive
+        gradients in ``.grad`` when ``tape.backward()`` runs.
+    Returns:
+        dict of [H * W] arrays: "values" (vector 3 + C), "depth", "alpha", "depth_sq".
+        "values", "depth" and "alpha" carry gradients when a tape is given.
+    """
+    st = raster_forward(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
+                        outputs_require_grad=tape is not None)
+    p = intrinsics.width * intrinsics.height
+    alpha = wp.empty(p, dtype=float, device=st.device, requires_grad=tape is not None)
+    wp.launch(one_minus, dim=p, inputs=[st.out_transmittance], outputs=[alpha], device=st.device, record_tape=False)
+    outputs = {"values": st.out_values, "depth": st.out_depth, "alpha": alpha, "depth_sq": st.out_depth_sq}
+    if tape is None:
+        return outputs
+    def backward():
+        grads = raster_backward(st, st.out_values.grad, st.out_depth.grad, alpha.grad,
+                                want_pose=w2c.requires_grad)
+        for name, arr in (("means", means), ("log_radii", log_radii), ("opacity_logits", opacity_logits),
+                          ("values", values), ("w2c", w2c)):
+            if arr.requires_grad:
+                wp.launch(make_accumulate_kernel(arr.dtype), dim=arr.shape[0], inputs=[grads[name]],
+                          outputs=[arr.grad], device=st.device, record_tape=False)
+
+    tape.record_func(backward, arrays=[st.out_values, st.out_depth, alpha])
+    return outputs
+
+
+# --------------------------------------------------------------------------------------------
+# the torch front
+# --------------------------------------------------------------------------------------------
+class RasterizeFunction(torch.autograd.Function):
+    """torch.autograd wrapper of ``raster_forward`` / ``raster_backward``."""
+
+    @staticmethod
+    def forward(ctx, means, log_radii, opacity_logits, values, w2c, intrinsics, settings):
+        n, f = values.shape
+        device = warp_device(means.device)
+        vecF, _, _ = make_rasterize_kernels(f)
+        with wp.ScopedDevice(device):
+            st = raster_forward(
+                wp.from_torch(means.detach().contiguous(), dtype=wp.vec3),
+                wp.from_torch(log_radii.detach().contiguous()),
+                wp.from_torch(opacity_logits.detach().contiguous()),
+                wp.from_torch(values.detach().contiguous(), dtype=vecF),
+                wp.from_torch(w2c.detach().reshape(1, 4, 4).contiguous(), dtype=wp.mat44),
+                intrinsics, settings,
+            )
+        H, W = intrinsics.height, intrinsics.width
+        img = wp.to_torch(st.out_values).reshape(H, W, f)
+        depth = wp.to_torch(st.out_depth).reshape(H, W)
+        alpha = 1.0 - wp.to_torch(st.out_transmittance).reshape(H, W)
+        depth_sq = wp.to_torch(st.out_depth_sq).reshape(H, W)
+        ctx.state = st
+        ctx.mark_non_differentiable(depth_sq)
+        return img, depth, alpha, depth_sq
+
+    @staticmethod
+    def backward(ctx, g_img, g_depth, g_alpha, _g_depth_sq):
+        st: RasterState = ctx.state
+        f = st.num_channels
+        vecF, _, _ = make_rasterize_kernels(f)
+        p = st.intrinsics.width * st.intrinsics.height
+        dev = g_img.device if g_img is not None else (g_depth.device if g_depth is not None else g_alpha.device)
+
+        def flat(g, shape):
+            return torch.zeros(shape, device=dev) if g is None else g.reshape(shape).float().contiguous()
+
+        with wp.ScopedDevice(st.device):
+            grads = raster_backward(
+                st,
+                wp.from_torch(flat(g_img, (p, f)), dtype=vecF),
+                wp.from_torch(flat(g_depth, (p,))),
+                wp.from_torch(flat(g_alpha, (p,))),
+                want_pose=ctx.needs_input_grad[4],
+            )
+        n = st.means.shape[0]
+        ctx.state = None
+        return (
+            wp.to_torch(grads["means"]).reshape(n, 3),
+            wp.to_torch(grads["log_radii"]),
+            wp.to_torch(grads["opacity_logits"]),
+            wp.to_torch(grads["values"]).reshape(n, f),
+            wp.to_torch(grads["w2c"]).reshape(4, 4) if ctx.needs_input_grad[4] else None,
+            None,
+            None,
+        )
+
+
+def check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c, intrinsics) -> None:
+    """Raise ValueError naming the first input that is malformed."""
+    if not isinstance(intrinsics, Intrinsics):
+        raise ValueError(f"intrinsics must be stamics_warp.camera.Intrinsics, got {type(intrinsics).__name__}")
+    tensors = {"means": means, "log_radii": log_radii, "opacity_logits": opacity_logits, "colors": colors,
+               "features": features, "w2c": w2c}
+    for name, t in tensors.items():
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if t.dtype != torch.float32:
+            raise ValueError(f"{name} must be float32, got {t.dtype}")
+        if t.device != means.device:
+            raise ValueError(f"{name} is on {t.device} but means is on {means.device}; put all inputs on one device")
+    n = means.shape[0] if means.ndim == 2 else -1
+    expected = {"means": (n, 3), "log_radii": (n,), "opacity_logits": (n,), "colors": (n, 3), "w2c": (4, 4)}
+    if means.ndim != 2 or means.shape[1] != 3:
+        raise ValueError(f"means must have shape [N, 3], got {list(means.shape)}")
+    for name, shape in expected.items():
+        if tuple(tensors[name].shape) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (N={n}), got {list(tensors[name].shape)}")
+    if features.ndim != 2 or features.shape[0] != n:
+        raise ValueError(f"features must have shape [N, C] with N={n}, got {list(features.shape)}")
+    warp_device(means.device)
+    finite = torch.stack([torch.isfinite(t).all() for t in tensors.values()]).cpu()
+    if not bool(finite.all()):
+        bad = [name for name, ok in zip(tensors, finite.tolist()) if not ok]
+        raise ValueError(f"non-finite values (NaN or inf) in {', '.join(bad)}")
+    P = w2c.detach().double().cpu()
+    R = P[:3, :3]
+    if (R @ R.T - torch.eye(3, dtype=R.dtype)).abs().max() > 1e-3 or torch.det(R) < 0:
+        raise ValueError("w2c is not a rigid transform: its rotation block is not orthonormal with det +1")
+    if (P[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=P.dtype)).abs().max() > 1e-6:
+        raise ValueError(f"w2c last row must be [0, 0, 0, 1], got {P[3].tolist()}")
+
+
+def render(
+    means: torch.Tensor,
+    log_radii: torch.Tensor,
+    opacity_logits: torch.Tensor,
+    colors: torch.Tensor,
+    features: torch.Tensor | None,
+    w2c: torch.Tensor,
+    intrinsics: Intrinsics,
+    settings: RenderSettings = RenderSettings(),
+) -> RenderOutput:
+    """Render N isotropic Gaussians into a pinhole camera.
+
+    Args:
+        means: [N, 3] world positions.
+        log_radii: [N] log standard deviations (metres).
+        opacity_logits: [N] opacity logits.
+        colors: [N, 3] colours.
+        features: [N, C] extra channels (semantics) or None for C = 0.
+        w2c: [4, 4] world-to-camera (OpenCV axes); differentiable.
+        intrinsics: the camera.
+        settings: compositing constants.
+    Returns:
+        RenderOutput with [H, W, ...] tensors on the inputs' device.
+    """
+    if features is None:
+        features = torch.zeros(means.shape[0] if means.ndim == 2 else 0, 0, device=means.device)
+    if settings.check_inputs:
+        check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c, intrinsics)
+    values = torch.cat([colors, features], dim=1) if features.shape[1] else colors
+    img, depth, alpha, depth_sq = RasterizeFunction.apply(means, log_radii, opacity_logits, values, w2c, intrinsics, settings)
+    return RenderOutput(color=img[..., :3], depth=depth, silhouette=alpha, features=img[..., 3:], depth_sq=depth_sq)
+
+
+def render_map(gmap, w2c: torch.Tensor, intrinsics: Intrinsics, settings: RenderSettings = RenderSettings()) -> RenderOutput:
+    """``render`` for a ``GaussianMap``."""
+    return render(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, intrinsics, settings)

@@ -1,0 +1,272 @@
+"""The Warp rasterizer against the dense PyTorch reference, finite differences and bad input."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.kernels.rasterize import make_rasterize_kernels
+from stamics_warp.render import RenderSettings, rasterize_warp, render
+from stamics_warp.render_reference import render_reference
+
+K = Intrinsics(fx=40.0, fy=42.0, cx=23.5, cy=17.5, width=48, height=36)  # 3x3 tiles, partial edges
+FIELDS = ("color", "depth", "silhouette", "features", "depth_sq")
+
+
+def random_scene(seed: int, n: int = 80, c: int = 2, spread: float = 0.5) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "means": torch.randn(n, 3, generator=g) * spread + torch.tensor([0.0, 0.0, 2.0]),
+        "log_radii": torch.log(torch.rand(n, generator=g) * 0.1 + 0.03),
+        "opacity_logits": torch.randn(n, generator=g) * 1.5,
+        "colors": torch.rand(n, 3, generator=g),
+        "features": torch.randn(n, c, generator=g),
+    }
+
+
+def assert_forward_matches(scene: dict, w2c: torch.Tensor, settings: RenderSettings = RenderSettings(), atol=1e-5):
+    out = render(**scene, w2c=w2c, intrinsics=K, settings=settings)
+    ref = render_reference(**{k: v.double() for k, v in scene.items()}, w2c=w2c.double(), intrinsics=K, settings=settings)
+    for name in FIELDS:
+        got, want = getattr(out, name), getattr(ref, name).float()
+        assert got.shape == want.shape, name
+        # depth_sq scales with depth^2 (~4 here): compare relative to that scale.
+        tol = atol * (8 if name == "depth_sq" else 1)
+        err = (got - want).abs().max().item() if got.numel() else 0.0
+        assert err <= tol, f"{name}: max |warp - reference| = {err:.3g} > {tol}"
+    return out
+
+
+# ------------------------------------------------------------------------------------ forward
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_forward_matches_reference_random(seed):
+    assert_forward_matches(random_scene(seed), torch.eye(4))
+
+
+def test_forward_matches_reference_hard_cases():
+    s = random_scene(3, n=40)
+    # behind the camera, at the near plane, far off screen, huge and tiny radii, saturating opacity
+    s["means"][0] = torch.tensor([0.0, 0.0, -1.0])
+    s["means"][1] = torch.tensor([0.0, 0.0, 0.005])
+    s["means"][2] = torch.tensor([50.0, 0.0, 2.0])
+    s["means"][3] = torch.tensor([0.0, -40.0, 1.0])
+    s["log_radii"][4] = math.log(3.0)  # covers every tile
+    s["log_radii"][5] = math.log(1e-4)  # well under a pixel
+    s["opacity_logits"][6:20] = 12.0  # opacity 1 - 6e-6: clamped to alpha_max
+    s["means"][6:20, :2] *= 0.1  # overlapping saturated stack: early termination
+    out = assert_forward_matches(s, torch.eye(4))
+    assert out.silhouette.max() > 0.999  # termination reached somewhere
+
+
+def test_forward_with_pose_and_no_features():
+    s = random_scene(4, c=0)
+    w2c = pose_matrix(torch.tensor([0.98, 0.1, -0.05, 0.12]), torch.tensor([0.1, -0.05, 0.2]))
+    out = assert_forward_matches(s, w2c)
+    assert out.features.shape == (K.height, K.width, 0)
+
+
+def test_empty_map_and_everything_culled():
+    empty = random_scene(0, n=0)
+    out = assert_forward_matches(empty, torch.eye(4))
+    assert torch.all(out.silhouette == 0) and torch.all(out.color == 0)
+    behind = random_scene(0, n=10)
+    behind["means"][:, 2] = -2.0
+    out = assert_forward_matches(behind, torch.eye(4))
+    assert torch.all(out.silhouette == 0)
+
+
+def test_single_gaussian_is_analytic():
+    # One Gaussian at the principal point: silhouette at its centre equals its opacity.
+    s = {"means": torch.tensor([[0.0, 0.0, 2.0]]), "log_radii": torch.tensor([math.log(0.1)]),
+         "opacity_logits": torch.tensor([0.0]), "colors": torch.tensor([[1.0, 0.5, 0.25]]), "features": torch.zeros(1, 0)}
+    k = Intrinsics(50.0, 50.0, 16.0, 16.0, 33, 33)
+    out = render(**s, w2c=torch.eye(4), intrinsics=k)
+    assert out.silhouette[16, 16].item() == pytest.approx(0.5, abs=1e-6)
+    assert out.depth[16, 16].item() == pytest.approx(1.0, abs=1e-6)  # 0.5 * 2 m
+    # one screen std away (fx r / z = 2.5 px) alpha falls by exp(-1/2)
+    off = 0.5 * math.exp(-0.5 * (2.0 / 2.5) ** 2)
+    assert out.silhouette[16, 18].item() == pytest.approx(off, abs=1e-6)
+
+
+# ------------------------------------------------------------------------------------ gradients
+GRAD_SETTINGS = RenderSettings(min_alpha=1e-7)  # no visible alpha cut-off jumps under finite differences
+PARAMS = ("means", "log_radii", "opacity_logits", "colors", "features", "quat", "trans")
+
+
+def _loss_fn(seed: int, c: int):
+    g = torch.Generator().manual_seed(100 + seed)
+    wc = torch.randn(K.height, K.width, 3 + c, generator=g, dtype=torch.float64)
+    wd = torch.randn(K.height, K.width, generator=g, dtype=torch.float64)
+    wa = torch.randn(K.height, K.width, generator=g, dtype=torch.float64)
+
+    def loss(out) -> torch.Tensor:
+        img = torch.cat([out.color, out.features], dim=-1).double()
+        return (img * wc).sum() + (out.depth.double() * wd).sum() + (out.silhouette.double() * wa).sum()
+
+    return loss
+
+
+def _evaluate(renderer, params: dict, loss, dtype, settings=GRAD_SETTINGS, grad=True):
+    ps = {k: v.detach().to(dtype).requires_grad_(grad) for k, v in params.items()}
+    w2c = pose_matrix(ps["quat"], ps["trans"])
+    out = renderer(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, settings)
+    value = loss(out)
+    if not grad:
+        return value.item(), None
+    value.backward()
+    return value.item(), {k: (v.grad if v.grad is not None else torch.zeros_like(v)).double() for k, v in ps.items()}
+
+
+def _params(seed: int, c: int = 2) -> dict:
+    p = random_scene(seed, n=50, c=c, spread=0.4)
+    p["log_radii"] = p["log_radii"] + 0.5  # larger screen footprints: more pixels per Gaussian
+    g = torch.Generator().manual_seed(200 + seed)
+    p["quat"] = torch.tensor([1.0, 0.0, 0.0, 0.0]) + 0.05 * torch.randn(4, generator=g)
+    p["trans"] = 0.05 * torch.randn(3, generator=g)
+    return p
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gradients_match_reference_autograd(seed):
+    params, loss = _params(seed), _loss_fn(seed, 2)
+    _, g_warp = _evaluate(render, params, loss, torch.float32)
+    _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
+    for name in PARAMS:
+        scale = g_ref[name].abs().max().item() + 1e-12
+        err = (g_warp[name] - g_ref[name]).abs().max().item()
+        # float32 kernels against a float64 reference: 1e-4 of the largest gradient entry
+        assert err <= 1e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gradients_match_finite_differences(seed):
+    """Warp backward against central differences of the Warp forward, for every input.
+
+    Float32 forward: eps = 1e-3 and a tolerance of 2 % of the gradient scale plus 2e-2 absolute
+    (the float32 loss carries about 1e-4 rounding noise, divided by 2 eps).
+    """
+    params, loss = _params(seed), _loss_fn(seed, 2)
+    _, g_warp = _evaluate(render, params, loss, torch.float32)
+    rng = np.random.default_rng(seed)
+    eps = 1e-3
+    for name in PARAMS:
+        flat = params[name].reshape(-1)
+        grad = g_warp[name].reshape(-1)
+        # the entries with the largest gradients plus a few random ones
+        idx = set(torch.topk(grad.abs(), k=min(4, flat.numel())).indices.tolist())
+        idx |= set(rng.choice(flat.numel(), size=min(3, flat.numel()), replace=False).tolist())
+        for i in sorted(idx):
+            plus, minus = {k: v.clone() for k, v in params.items()}, {k: v.clone() for k, v in params.items()}
+            plus[name].reshape(-1)[i] += eps
+            minus[name].reshape(-1)[i] -= eps
+            lp, _ = _evaluate(render, plus, loss, torch.float32, grad=False)
+            lm, _ = _evaluate(render, minus, loss, torch.float32, grad=False)
+            fd = (lp - lm) / (2 * eps)
+            tol = 0.02 * grad.abs().max().item() + 2e-2
+            assert abs(fd - grad[i].item()) <= tol, f"{name}[{i}]: finite difference {fd:.5g} vs backward {grad[i].item():.5g}"
+
+
+def test_gradients_with_saturated_and_terminated_pixels():
+    params = _params(5, c=0)
+    params["opacity_logits"][:25] = 8.0  # many near-opaque Gaussians: clamp and early termination
+    params["means"][:25, :2] *= 0.2
+    loss = _loss_fn(5, 0)
+    _, g_warp = _evaluate(render, params, loss, torch.float32)
+    _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
+    for name in PARAMS:
+        if g_ref[name].numel() == 0:
+            continue  # C = 0: no feature channels
+        scale = g_ref[name].abs().max().item() + 1e-12
+        assert (g_warp[name] - g_ref[name]).abs().max().item() <= 2e-4 * scale, name
+
+
+def test_tape_front_matches_torch_front():
+    """A Warp-native caller gets the same gradients through wp.Tape as torch autograd gives."""
+    s = random_scene(7, n=40, c=1)
+    vec, _, _ = make_rasterize_kernels(4)
+    arrays = {
+        "means": wp.array(s["means"].numpy(), dtype=wp.vec3, requires_grad=True),
+        "log_radii": wp.array(s["log_radii"].numpy(), dtype=float, requires_grad=True),
+        "opacity_logits": wp.array(s["opacity_logits"].numpy(), dtype=float, requires_grad=True),
+        "values": wp.array(torch.cat([s["colors"], s["features"]], 1).numpy(), dtype=vec, requires_grad=True),
+        "w2c": wp.array(np.eye(4, dtype=np.float32).reshape(1, 4, 4), dtype=wp.mat44, requires_grad=True),
+    }
+    weights = torch.randn(K.height * K.width, generator=torch.Generator().manual_seed(1))
+    w_wp = wp.array(weights.numpy(), dtype=float)
+    loss = wp.zeros(1, dtype=float, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        out = rasterize_warp(*arrays.values(), intrinsics=K, tape=tape)
+        wp.launch(_weighted_sum, dim=K.width * K.height, inputs=[out["depth"], out["alpha"], out["values"], w_wp], outputs=[loss])
+    tape.backward(loss)
+
+    ts = {k: v.clone().requires_grad_(True) for k, v in s.items()}
+    w2c = torch.eye(4, requires_grad=True)
+    o = render(**ts, w2c=w2c, intrinsics=K)
+    w = weights.reshape(K.height, K.width)
+    value = (w * o.depth).sum() + (w * o.silhouette).sum() + (w * o.features[..., 0]).sum()
+    value.backward()
+    assert loss.numpy()[0] == pytest.approx(value.item(), rel=1e-5)
+    np.testing.assert_allclose(arrays["means"].grad.numpy(), ts["means"].grad.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(arrays["log_radii"].grad.numpy(), ts["log_radii"].grad.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(arrays["opacity_logits"].grad.numpy(), ts["opacity_logits"].grad.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(arrays["values"].grad.numpy()[:, 3], ts["features"].grad.numpy()[:, 0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(arrays["w2c"].grad.numpy()[0], w2c.grad.numpy(), rtol=1e-4, atol=1e-4)
+    assert np.abs(arrays["means"].grad.numpy()).max() > 0
+
+
+@wp.kernel
+def _weighted_sum(depth: wp.array(dtype=float), alpha: wp.array(dtype=float), values: wp.array(dtype=wp.types.vector(length=4, dtype=float)),
+                  w: wp.array(dtype=float), out: wp.array(dtype=float)):
+    i = wp.tid()
+    wp.atomic_add(out, 0, w[i] * (depth[i] + alpha[i] + values[i][3]))
+
+
+# ------------------------------------------------------------------------------------ bad input
+def _good():
+    return dict(random_scene(0, n=5), w2c=torch.eye(4), intrinsics=K)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda a: a.update(means=torch.zeros(5, 2)), "means must have shape"),
+        (lambda a: a.update(log_radii=torch.zeros(4)), "log_radii must have shape"),
+        (lambda a: a.update(colors=torch.zeros(5, 3, dtype=torch.float64)), "colors must be float32"),
+        (lambda a: a.update(features=torch.zeros(4, 2)), "features must have shape"),
+        (lambda a: a["means"].__setitem__((0, 0), float("nan")), "non-finite values .* means"),
+        (lambda a: a["opacity_logits"].__setitem__(0, float("inf")), "non-finite values .* opacity_logits"),
+        (lambda a: a.update(w2c=torch.eye(4) * 2), "not a rigid transform"),
+        (lambda a: a.update(w2c=torch.eye(3)), "w2c must have shape"),
+        (lambda a: a["w2c"].__setitem__((3, 0), 1.0), "last row"),
+        (lambda a: a.update(intrinsics=(40, 40, 20, 20, 48, 36)), "Intrinsics"),
+        (lambda a: a.update(means=a["means"].numpy()), "must be a torch.Tensor"),
+    ],
+)
+def test_bad_input_raises_value_error(change, message):
+    args = _good()
+    change(args)
+    with pytest.raises(ValueError, match=message):
+        render(**args)
+
+
+@pytest.mark.parametrize("bad", [dict(fx=-1.0), dict(width=0), dict(cy=float("nan")), dict(height=2.5)])
+def test_bad_camera_raises(bad):
+    kw = dict(fx=40.0, fy=40.0, cx=20.0, cy=20.0, width=40, height=40)
+    kw.update(bad)
+    with pytest.raises(ValueError, match="Intrinsics"):
+        Intrinsics(**kw)
+
+
+# ------------------------------------------------------------------------------------ devices
+@pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    s = random_scene(9)
+    cpu = render(**s, w2c=torch.eye(4), intrinsics=K)
+    gpu = render(**{k: v.cuda() for k, v in s.items()}, w2c=torch.eye(4).cuda(), intrinsics=K)
+    for name in FIELDS:
+        assert torch.allclose(getattr(cpu, name), getattr(gpu, name).cpu(), atol=1e-5), name
