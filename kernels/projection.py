@@ -5,9 +5,6 @@ Gaussian is axis aligned with standard deviations (fx r / d, fy r / d).
 """
 import warp as wp
 
-TILE_SIZE = wp.constant(16)
-
-
 @wp.kernel
 def project_gaussians(
     means: wp.array(dtype=wp.vec3),  # [N]
@@ -22,6 +19,7 @@ def project_gaussians(
     height: int,
     tiles_x: int,
     tiles_y: int,
+    tile_size: int,
     near: float,
     min_alpha: float,
     # outputs
@@ -53,7 +51,7 @@ def project_gaussians(
     sigma[i] = wp.vec2(sx, sy)
     # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.
     ext = wp.sqrt(2.0 * wp.log(o / min_alpha))
-    ts = float(TILE_SIZE)
+    ts = float(tile_size)
     # Clamp in float before int conversion: near-plane Gaussians project to huge coordinates.
     fx0 = wp.clamp(wp.floor((u - sx * ext) / ts), 0.0, float(tiles_x))
     fx1 = wp.clamp(wp.floor((u + sx * ext) / ts) + 1.0, 0.0, float(tiles_x))

@@ -1,8 +1,9 @@
 """Front-to-back alpha compositing over tiles, forward and explicit backward.
 
-One thread per pixel; a block of 256 threads is one 16x16 tile, so the threads of a block read
-the same Gaussians. Colour and the C feature channels travel together as one vector of 3 + C
-floats: C is fixed when the kernels are built (``make_rasterize_kernels(C)``).
+One thread per pixel; a block of threads is one tile (16x16 on the GPU), so the threads of a
+block read the same Gaussians. Colour and the C feature channels travel together as one vector
+of 3 + C floats: C and the tile size are fixed when the kernels are built
+(``make_rasterize_kernels(3 + C, tile)``).
 
 Forward, per pixel, over the tile's Gaussians sorted by depth:
     alpha_i = min(alpha_max, o_i exp(-((x-u_i)^2/sx_i^2 + (y-v_i)^2/sy_i^2) / 2)); skip if < min_alpha
@@ -16,13 +17,13 @@ import functools
 
 import warp as wp
 
-from .projection import TILE_SIZE
 
 
 @functools.lru_cache(maxsize=None)
-def make_rasterize_kernels(num_channels: int):
+def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``."""
     vecF = wp.types.vector(length=num_channels, dtype=wp.float32)
+    TILE_SIZE = wp.constant(tile_size)
 
     @wp.kernel(module="unique")
     def rasterize_forward(

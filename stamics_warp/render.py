@@ -17,10 +17,9 @@ import warp as wp
 from stamics_warp.camera import Intrinsics
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
 from stamics_warp.kernels.binning import emit_tile_keys, tile_ranges_from_keys
-from stamics_warp.kernels.projection import TILE_SIZE, project_gaussians, project_gaussians_backward
+from stamics_warp.kernels.projection import project_gaussians, project_gaussians_backward
 from stamics_warp.kernels.rasterize import make_rasterize_kernels
 
-_TILE = int(TILE_SIZE)
 
 
 @dataclass(frozen=True)
@@ -34,6 +33,8 @@ class RenderSettings:
         t_eps: compositing stops before the Gaussian that would bring transmittance below this.
         check_inputs: validate shapes, devices and finiteness (one host sync); the SLAM loop
             turns it off inside its optimisation loops after checking once.
+        tile_size: tile edge in pixels; None picks 16 on CUDA (one thread block per tile) and 4
+            on the CPU, where Warp runs a launch on one thread and shorter per-tile lists win.
     """
 
     near: float = 0.01
@@ -41,6 +42,14 @@ class RenderSettings:
     alpha_max: float = 0.99
     t_eps: float = 1e-4
     check_inputs: bool = True
+    tile_size: int | None = None
+
+    def tile_for(self, device: str) -> int:
+        if self.tile_size is not None:
+            if self.tile_size < 1 or self.tile_size > 32:
+                raise ValueError(f"RenderSettings.tile_size must be in [1, 32], got {self.tile_size}")
+            return self.tile_size
+        return 16 if device.startswith("cuda") else 4
 
 
 @dataclass
@@ -93,8 +102,9 @@ class RasterState:
         self.settings = settings
         self.num_channels = num_channels
         self.device = device
-        self.tiles_x = (intrinsics.width + _TILE - 1) // _TILE
-        self.tiles_y = (intrinsics.height + _TILE - 1) // _TILE
+        self.tile = settings.tile_for(device)
+        self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
+        self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
         self.num_intersections = 0
 
 
@@ -114,8 +124,8 @@ def raster_forward(
 ) -> RasterState:
     """Project, bin, sort and composite. Returns the state holding outputs and intermediates."""
     device = str(means.device)
-    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_)
     st = RasterState(intrinsics, settings, values.dtype._length_, device)
+    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile)
     st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
     n = means.shape[0]
     K = intrinsics
@@ -129,7 +139,7 @@ def raster_forward(
         wp.launch(
             project_gaussians, dim=n,
             inputs=[means, log_radii, opacity_logits, w2c, K.fx, K.fy, K.cx, K.cy, K.width, K.height,
-                    st.tiles_x, st.tiles_y, settings.near, settings.min_alpha],
+                    st.tiles_x, st.tiles_y, st.tile, settings.near, settings.min_alpha],
             outputs=[st.xy, st.sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
             device=device, record_tape=False,
         )
@@ -160,11 +170,11 @@ def raster_forward(
     st.out_transmittance = _zeros(p, float, device)
     st.out_last = _zeros(p, wp.int32, device)
     wp.launch(
-        fwd, dim=num_tiles * _TILE * _TILE,
+        fwd, dim=num_tiles * st.tile * st.tile,
         inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, values,
                 K.width, K.height, st.tiles_x, settings.min_alpha, settings.alpha_max, settings.t_eps],
         outputs=[st.out_values, st.out_depth, st.out_depth_sq, st.out_transmittance, st.out_last],
-        device=device, block_dim=_TILE * _TILE, record_tape=False,
+        device=device, block_dim=st.tile * st.tile, record_tape=False,
     )
     return st
 
@@ -178,7 +188,7 @@ def raster_backward(
 ) -> dict[str, wp.array]:
     """Gradients of the loss with respect to every input, given output gradients."""
     device = st.device
-    vecF, _, bwd = make_rasterize_kernels(st.num_channels)
+    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile)
     n = st.means.shape[0]
     K = st.intrinsics
     g_xy = _zeros(n, wp.vec2, device)
@@ -196,12 +206,12 @@ def raster_backward(
         return out
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
-        bwd, dim=num_tiles * _TILE * _TILE,
+        bwd, dim=num_tiles * st.tile * st.tile,
         inputs=[st.tile_start, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
                 st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
-        device=device, block_dim=_TILE * _TILE, record_tape=False,
+        device=device, block_dim=st.tile * st.tile, record_tape=False,
     )
     wp.launch(
         project_gaussians_backward, dim=n,

@@ -43,8 +43,9 @@ def assert_forward_matches(scene: dict, w2c: torch.Tensor, settings: RenderSetti
 
 # ------------------------------------------------------------------------------------ forward
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_forward_matches_reference_random(seed):
-    assert_forward_matches(random_scene(seed), torch.eye(4))
+@pytest.mark.parametrize("tile", [None, 1, 8, 16])
+def test_forward_matches_reference_random(seed, tile):
+    assert_forward_matches(random_scene(seed), torch.eye(4), RenderSettings(tile_size=tile))
 
 
 def test_forward_matches_reference_hard_cases():
@@ -130,10 +131,10 @@ def _params(seed: int, c: int = 2) -> dict:
     return p
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_gradients_match_reference_autograd(seed):
+@pytest.mark.parametrize("seed, tile", [(0, None), (1, 16), (2, 8)])
+def test_gradients_match_reference_autograd(seed, tile):
     params, loss = _params(seed), _loss_fn(seed, 2)
-    _, g_warp = _evaluate(render, params, loss, torch.float32)
+    _, g_warp = _evaluate(render, params, loss, torch.float32, settings=RenderSettings(min_alpha=1e-7, tile_size=tile))
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
     for name in PARAMS:
         scale = g_ref[name].abs().max().item() + 1e-12

@@ -1,0 +1,35 @@
+# Defaults shared by every dataset (SplaTAM's Replica recipe). Other files extend this one.
+name: base
+device: auto
+seed: 0
+init:
+  pixel_stride: 1
+  opacity: 0.5
+  radius_scale: 1.0
+tracking:
+  iters: 40
+  lr_rotation: 0.0004
+  lr_translation: 0.002
+  depth_weight: 1.0
+  color_weight: 0.5
+  silhouette_threshold: 0.99
+  outlier_factor: 10.0
+  early_stop_patience: 10
+  early_stop_rel: 0.0001
+mapping:
+  iters: 60
+  every: 1
+  keyframe_every: 5
+  window: 24
+  lr_means: 0.0001
+  lr_colors: 0.0025
+  lr_opacity: 0.05
+  lr_log_radii: 0.001
+  prune_opacity: 0.005
+  prune_radius_factor: 0.1
+  scene_radius_divisor: 3.0
+densify:
+  silhouette_threshold: 0.5
+  depth_error_factor: 50.0
+output:
+  checkpoint_every: 5

@@ -1,0 +1,50 @@
+#!/usr/bin/env python
+"""Run STAMICS SLAM on a sequence and write trajectories, metrics, pictures and the map.
+
+    python scripts/reconstruct.py --cfg default                 # generated scene, no download
+    python scripts/reconstruct.py --cfg replica.yaml --data ../shared/data/replica/room0
+    python scripts/reconstruct.py --cfg tum --set tracking.iters=100 --frames 50
+    python scripts/reconstruct.py --cfg default --resume        # continue an interrupted run
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cfg", default="default", help="config file or bare name in configs/ (default: default)")
+    ap.add_argument("--data", default=None, help="sequence folder (overrides data.root)")
+    ap.add_argument("--out", default=None, help="output folder (default: outputs/<config name>)")
+    ap.add_argument("--device", default=None, help="cpu, cuda or auto (overrides device)")
+    ap.add_argument("--frames", type=int, default=None, help="process at most this many frames")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set tracking.iters=20 (repeatable)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+
+    from stamics_warp.config import ConfigError, load_config
+    from stamics_warp.slam import SLAMDiverged, run_slam
+
+    try:
+        overrides = list(args.overrides) + ([f"device={args.device}"] if args.device else [])
+        cfg = load_config(args.cfg, overrides)
+        out = Path(args.out) if args.out else Path("outputs") / cfg.name
+        result = run_slam(cfg, out, data_root=args.data, max_frames=args.frames, resume=args.resume,
+                          progress=not args.no_progress)
+    except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result.metrics, indent=2))
+    print(f"wrote {out}/ (metrics.json, traj_est.txt, trajectory.png, renders/, map.usdc, map.ply, checkpoint.pt)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

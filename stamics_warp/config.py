@@ -1,0 +1,353 @@
+"""Typed configuration: YAML files with inheritance, loaded into dataclasses.
+
+A YAML file may name the file it extends (``extends: base.yaml``, resolved beside it); its keys
+override the parent's, section by section. Unknown keys and values of the wrong type are errors
+that name the file and list the valid keys. Command-line overrides use dotted keys:
+``--set tracking.iters=20``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from stamics_warp.data import DatasetKind
+from stamics_warp.semantics.config import SemanticsConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid."""
+
+
+@dataclass
+class DataConfig:
+    """Which sequence to read and how.
+
+    Attributes:
+        kind: dataset layout; GENERATED makes the scene on first use when ``root`` is missing.
+        root: sequence folder (relative paths are relative to the working directory).
+        start, end, stride: frame slice.
+        resize: [width, height] to resize frames to (intrinsics follow), or null.
+        crop_edge: pixels removed on every side after resizing.
+        tum_camera: fr1 / fr2 / fr3 intrinsics for TUM (null: inferred from the folder name).
+        tum_max_dt: largest RGB/depth/ground-truth timestamp gap accepted (seconds).
+        undistort: undistort TUM fr1 colour with the published coefficients.
+        scene_frames, scene_width, scene_height, scene_seed, scene_noise: the generated scene.
+    """
+
+    kind: DatasetKind = DatasetKind.GENERATED
+    root: str = "outputs/scenes/default"
+    start: int = 0
+    end: int | None = None
+    stride: int = 1
+    resize: list[int] | None = None
+    crop_edge: int = 0
+    tum_camera: str | None = None
+    tum_max_dt: float = 0.08
+    undistort: bool = False
+    scene_frames: int = 40
+    scene_width: int = 320
+    scene_height: int = 240
+    scene_seed: int = 0
+    scene_noise: bool = False
+
+
+@dataclass
+class InitConfig:
+    """The map made from the first frame.
+
+    Attributes:
+        pixel_stride: one Gaussian every ``pixel_stride`` pixels in each direction.
+        opacity: initial opacity of new Gaussians.
+        radius_scale: radius = radius_scale * depth / mean focal length (1 = one pixel std).
+    """
+
+    pixel_stride: int = 1
+    opacity: float = 0.5
+    radius_scale: float = 1.0
+
+
+@dataclass
+class TrackingConfig:
+    """Camera tracking with the map fixed.
+
+    Attributes:
+        iters: largest number of iterations per frame.
+        lr_rotation, lr_translation: Adam learning rates of the quaternion and translation.
+        depth_weight, color_weight: loss weights (L1, summed over pixels).
+        silhouette_threshold: only pixels this well explained by the map enter the loss.
+        outlier_factor: pixels whose depth error exceeds this times the median are ignored
+            (0 disables).
+        early_stop_patience: stop when the loss has not improved for this many iterations
+            (0 disables early stopping).
+        early_stop_rel: an improvement below this fraction of the loss does not count.
+        use_gt_pose: skip tracking and use ground truth (mapping-only runs).
+        constant_velocity: initialise from the last two poses.
+        max_step_m: a tracked camera moving further than this in one frame counts as diverged.
+    """
+
+    iters: int = 40
+    lr_rotation: float = 4e-4
+    lr_translation: float = 2e-3
+    depth_weight: float = 1.0
+    color_weight: float = 0.5
+    silhouette_threshold: float = 0.99
+    outlier_factor: float = 10.0
+    early_stop_patience: int = 10
+    early_stop_rel: float = 1e-4
+    use_gt_pose: bool = False
+    constant_velocity: bool = True
+    max_step_m: float = 0.5
+
+
+@dataclass
+class MappingConfig:
+    """Map optimisation with poses fixed.
+
+    Attributes:
+        iters: iterations per mapped frame.
+        every: map every this many frames.
+        keyframe_every: add a keyframe every this many frames.
+        window: frames optimised together: the current one plus the best-overlapping keyframes.
+        overlap_samples: pixels sampled for keyframe overlap.
+        lr_means, lr_colors, lr_opacity, lr_log_radii, lr_features: Adam learning rates.
+        depth_weight, color_weight, ssim_weight: depth L1 + color_weight * ((1 - s) L1 + s (1 - SSIM)).
+        prune_opacity: Gaussians below this opacity are removed after mapping a frame.
+        prune_radius_factor: Gaussians larger than this times the scene radius are removed.
+        scene_radius_divisor: scene radius = max first-frame depth / this.
+    """
+
+    iters: int = 60
+    every: int = 1
+    keyframe_every: int = 5
+    window: int = 24
+    overlap_samples: int = 1600
+    lr_means: float = 1e-4
+    lr_colors: float = 2.5e-3
+    lr_opacity: float = 0.05
+    lr_log_radii: float = 1e-3
+    lr_features: float = 5e-3
+    depth_weight: float = 1.0
+    color_weight: float = 0.5
+    ssim_weight: float = 0.2
+    prune_opacity: float = 0.005
+    prune_radius_factor: float = 0.1
+    scene_radius_divisor: float = 3.0
+
+
+@dataclass
+class DensifyConfig:
+    """Where new Gaussians are added before mapping a frame.
+
+    Attributes:
+        silhouette_threshold: pixels the map covers less than this get Gaussians.
+        depth_error_factor: or where observed depth is in front of the map by more than this
+            times the median depth error.
+        pixel_stride: sample new Gaussians every this many pixels.
+    """
+
+    silhouette_threshold: float = 0.5
+    depth_error_factor: float = 50.0
+    pixel_stride: int = 1
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes.
+
+    Attributes:
+        checkpoint_every: write checkpoint.pt every this many frames (and at the end).
+        eval_every: evaluate rendering on every this-many-th frame at the end.
+        image_frames: how many rendered-vs-observed pictures to save.
+        export_usd, export_ply: export the final map.
+    """
+
+    checkpoint_every: int = 5
+    eval_every: int = 1
+    image_frames: int = 3
+    export_usd: bool = True
+    export_ply: bool = True
+
+
+@dataclass
+class SLAMConfig:
+    """A whole run."""
+
+    name: str = "stamics"
+    device: str = "auto"
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+# ------------------------------------------------------------------------------------ loading
+def resolve_config_path(name: str | Path) -> Path:
+    """A path as given, or a bare name (``replica`` / ``replica.yaml``) inside configs/."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    for candidate in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
+        if candidate.is_file():
+            return candidate
+    available = sorted(q.name for q in CONFIG_DIR.glob("*.yaml"))
+    raise FileNotFoundError(f"config not found: {name} (looked there and in {CONFIG_DIR}: {available})")
+
+
+def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict]]:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: circular 'extends' chain: {' -> '.join(str(s) for s in seen + (path,))}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+    parent = data.pop("extends", None)
+    chain: list[tuple[Path, dict]] = []
+    if parent is not None:
+        parent_path = (path.parent / parent) if not Path(parent).is_absolute() else Path(parent)
+        if not parent_path.is_file():
+            raise ConfigError(f"{path}: extends '{parent}', which does not exist ({parent_path})")
+        chain = _read_yaml_chain(parent_path, seen + (path,))
+    return chain + [(path, data)]
+
+
+def _merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check/convert ``value`` to the annotated type ``tp``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: invalid value {value!r}")
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, item_tp, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value.lower() if isinstance(value, str) else value)
+        except ValueError:
+            raise ConfigError(f"{where}: {value!r} is not one of {[m.value for m in tp]}") from None
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        return build_dataclass(tp, value, where)
+    return value
+
+
+def build_dataclass(cls, values: Any, where: str = "config"):
+    """Instantiate dataclass ``cls`` from a (nested) mapping, strictly."""
+    if isinstance(values, cls):
+        return values
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a mapping of {cls.__name__} keys, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in values if k not in fields]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(fields)}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in values.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``a.b=value`` -> (["a", "b"], parsed YAML value)."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must look like section.key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override '{text}': value is not valid YAML ({exc})") from None
+    return key.strip().split("."), value
+
+
+def load_config(name: str | Path | None = None, overrides: list[str] | None = None) -> SLAMConfig:
+    """Load a config file (with its ``extends`` chain) and apply dotted overrides.
+
+    Args:
+        name: file path or bare name in configs/; None gives the built-in defaults.
+        overrides: e.g. ["tracking.iters=20", "data.root=/data/room0"].
+    """
+    merged: dict = {}
+    where = "defaults"
+    if name is not None:
+        path = resolve_config_path(name)
+        where = str(path)
+        for _, data in _read_yaml_chain(path):
+            merged = _merge(merged, data)
+    for text in overrides or []:
+        keys, value = parse_override(text)
+        node = merged
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override '{text}': '{k}' is not a section")
+        node[keys[-1]] = value
+    return build_dataclass(SLAMConfig, merged, where)
+
+
+def config_to_dict(cfg) -> dict:
+    """Plain-YAML-serialisable dict of a config (enums as their values)."""
+
+    def convert(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: convert(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, enum.Enum):
+            return v.value
+        if isinstance(v, (list, tuple)):
+            return [convert(x) for x in v]
+        return v
+
+    return convert(cfg)

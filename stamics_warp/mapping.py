@@ -1,0 +1,130 @@
+"""Map building: Gaussians from depth, densification, mapping iterations and pruning.
+
+Mapping optimises every Gaussian parameter with the poses fixed, one frame per iteration drawn
+from the current frame and its selected keyframes. Loss (SplaTAM): depth L1 + w_c ((1 - s) L1 +
+s (1 - SSIM)) on colour, means over valid-depth pixels, no silhouette mask.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from stamics_warp.camera import Intrinsics
+from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
+from stamics_warp.eval.image import ssim
+from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
+from stamics_warp.keyframes import Keyframe, backproject
+from stamics_warp.render import RenderSettings, render, render_map
+
+
+def gaussians_from_pixels(
+    rgb: torch.Tensor,  # [H, W, 3]
+    depth: torch.Tensor,  # [H, W]
+    w2c: torch.Tensor,  # [4, 4]
+    intrinsics: Intrinsics,
+    mask: torch.Tensor,  # [H, W] bool
+    pixel_stride: int,
+    opacity: float,
+    radius_scale: float,
+    num_features: int,
+) -> GaussianMap:
+    """One Gaussian per selected valid-depth pixel (every ``pixel_stride``-th in x and y)."""
+    keep = mask & (depth > 0)
+    if pixel_stride > 1:
+        grid = torch.zeros_like(keep)
+        grid[::pixel_stride, ::pixel_stride] = True
+        keep = keep & grid
+    yx = torch.nonzero(keep)
+    pixels = yx.flip(1)
+    pts_cam = backproject(depth, intrinsics, pixels)
+    c2w = torch.linalg.inv(w2c)
+    pts = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
+    focal = 0.5 * (intrinsics.fx + intrinsics.fy)
+    radii = radius_scale * pixel_stride * pts_cam[:, 2] / focal
+    colors = rgb[yx[:, 0], yx[:, 1]]
+    return GaussianMap.from_points(pts, colors, radii, opacity=opacity, num_features=num_features)
+
+
+def initial_map(rgb, depth, w2c, intrinsics: Intrinsics, cfg: InitConfig, num_features: int = 0) -> GaussianMap:
+    """The map made from the first frame."""
+    return gaussians_from_pixels(rgb, depth, w2c, intrinsics, torch.ones_like(depth, dtype=torch.bool),
+                                 cfg.pixel_stride, cfg.opacity, cfg.radius_scale, num_features)
+
+
+def densify(
+    gmap: GaussianMap, rgb, depth, w2c, intrinsics: Intrinsics, cfg: DensifyConfig, init: InitConfig,
+    settings: RenderSettings,
+) -> tuple[GaussianMap, int]:
+    """Add Gaussians where the map is thin (low silhouette) or observed depth is in front of it.
+
+    Returns:
+        (new map, number of Gaussians added)
+    """
+    with torch.no_grad():
+        out = render_map(gmap, w2c, intrinsics, settings)
+        err = (out.depth - depth).abs()
+        valid = depth > 0
+        median = err[valid].median() if bool(valid.any()) else torch.tensor(0.0, device=depth.device)
+        behind = (out.depth > depth) & (err > cfg.depth_error_factor * median)
+        mask = ((out.silhouette < cfg.silhouette_threshold) | behind) & valid
+        if not bool(mask.any()):
+            return gmap, 0
+        new = gaussians_from_pixels(rgb, depth, w2c, intrinsics, mask, cfg.pixel_stride, init.opacity,
+                                    init.radius_scale, gmap.num_features)
+    return gmap.concat(new), len(new)
+
+
+def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig) -> torch.Tensor:
+    valid = depth > 0
+    depth_l1 = (out.depth - depth).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
+    color_l1 = (out.color - rgb).abs().mean()
+    color = (1.0 - cfg.ssim_weight) * color_l1
+    if cfg.ssim_weight > 0:
+        color = color + cfg.ssim_weight * (1.0 - ssim(out.color.clamp(0, 1), rgb))
+    return cfg.depth_weight * depth_l1 + cfg.color_weight * color
+
+
+@dataclass
+class MappingResult:
+    loss: float
+    iterations: int
+
+
+def map_frames(
+    gmap: GaussianMap,
+    frames: list[Keyframe],
+    intrinsics: Intrinsics,
+    cfg: MappingConfig,
+    settings: RenderSettings,
+    generator: torch.Generator,
+) -> MappingResult:
+    """Optimise the map in place over ``frames`` (the current frame last), poses fixed."""
+    params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
+    lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
+           "colors": cfg.lr_colors, "features": cfg.lr_features}
+    opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in PARAM_NAMES if params[n].numel()], eps=1e-15)
+    loss_value = float("nan")
+    for _ in range(cfg.iters):
+        kf = frames[int(torch.randint(0, len(frames), (1,), generator=generator))]
+        out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
+                     params["features"], kf.w2c, intrinsics, settings)
+        loss = mapping_loss(out, kf.rgb, kf.depth, cfg)
+        loss_value = float(loss.detach())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    for name in PARAM_NAMES:
+        setattr(gmap, name, params[name].detach())
+    return MappingResult(loss=loss_value, iterations=cfg.iters)
+
+
+def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[GaussianMap, int]:
+    """Remove near-transparent and oversized Gaussians. Returns (map, number removed)."""
+    keep = (gmap.opacities >= cfg.prune_opacity) & (gmap.radii <= cfg.prune_radius_factor * scene_radius)
+    removed = int((~keep).sum())
+    return (gmap.select(keep) if removed else gmap), removed
+
+
+def map_is_finite(gmap: GaussianMap) -> bool:
+    return all(bool(torch.isfinite(getattr(gmap, n)).all()) for n in PARAM_NAMES)

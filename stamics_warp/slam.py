@@ -1,0 +1,274 @@
+"""The SLAM loop: track each frame, densify, map over keyframes, checkpoint, evaluate, export.
+
+    >>> from stamics_warp.config import load_config
+    >>> from stamics_warp.slam import run_slam
+    >>> result = run_slam(load_config("default"), out_dir="outputs/default")
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from stamics_warp.config import SLAMConfig, config_to_dict
+from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_dataset
+from stamics_warp.gaussians import GaussianMap
+from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
+from stamics_warp.mapping import densify, initial_map, map_frames, map_is_finite, prune
+from stamics_warp.render import RenderSettings, render, render_map
+from stamics_warp.tracking import constant_velocity, track_frame
+
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_FORMAT = 1
+
+
+class SLAMDiverged(RuntimeError):
+    """Tracking or mapping produced a non-finite or implausible state."""
+
+
+def choose_device(name: str) -> torch.device:
+    """'auto' -> CUDA when torch and Warp both see a GPU, else CPU."""
+    import warp as wp
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() and wp.is_cuda_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not (torch.cuda.is_available() and wp.is_cuda_available()):
+        raise ValueError(f"device '{name}' requested but no CUDA device is visible to torch and Warp")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device '{name}': use cpu, cuda or auto")
+    return dev
+
+
+def open_sequence(cfg: SLAMConfig, data_root: str | Path | None = None, progress: bool = True) -> RGBDDataset:
+    """The dataset a config names (generating the default scene when it is missing)."""
+    d = cfg.data
+    root = Path(data_root) if data_root is not None else Path(d.root)
+    options = LoadOptions(start=d.start, end=d.end, stride=d.stride,
+                          resize=tuple(d.resize) if d.resize else None, crop_edge=d.crop_edge)
+    kwargs: dict = {}
+    if d.kind is DatasetKind.GENERATED:
+        from stamics_warp.data.generated import NoiseSpec, SceneSpec
+
+        noise = NoiseSpec(enabled=d.scene_noise)
+        kwargs = dict(spec=SceneSpec(seed=d.scene_seed, num_frames=d.scene_frames, width=d.scene_width,
+                                     height=d.scene_height, noise=noise), progress=progress)
+    elif d.kind is DatasetKind.TUM:
+        kwargs = dict(camera=d.tum_camera, max_dt=d.tum_max_dt, undistort=d.undistort)
+    ds = open_dataset(d.kind, root, options, **kwargs)
+    if len(ds) == 0:
+        raise ValueError(f"{root}: the sequence has no frames after slicing (start={d.start}, end={d.end}, stride={d.stride})")
+    return ds
+
+
+@dataclass
+class SLAMState:
+    """Everything needed to continue a run (what checkpoint.pt holds)."""
+
+    gmap: GaussianMap
+    w2c: list[torch.Tensor]  # estimated world-to-camera per processed frame
+    keyframe_ids: list[int]
+    next_frame: int
+    scene_radius: float
+    rng_state: torch.Tensor
+    stats: list[dict] = field(default_factory=list)
+
+
+def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDataset) -> None:
+    c2w = torch.stack([torch.linalg.inv(w.double().cpu()) for w in state.w2c]) if state.w2c else torch.zeros(0, 4, 4)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "map": state.gmap.state_dict(),
+        "w2c": [w.detach().cpu() for w in state.w2c],
+        "poses_c2w": c2w.numpy(),
+        "intrinsics": ds.intrinsics.as_dict(),
+        "keyframe_ids": list(state.keyframe_ids),
+        "frame_index": state.next_frame,
+        "scene_radius": state.scene_radius,
+        "rng_state": state.rng_state,
+        "stats": state.stats,
+        "config": config_to_dict(cfg),
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, str(tmp))
+    tmp.replace(path)  # atomic: an interruption never leaves a half-written checkpoint
+
+
+def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint to resume from: {path}")
+    try:
+        payload = torch.load(str(path), map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a stamics-warp SLAM checkpoint (format {CHECKPOINT_FORMAT})")
+    state = SLAMState(
+        gmap=GaussianMap.from_state_dict(payload["map"], device=device, source=str(path)),
+        w2c=[w.to(device) for w in payload["w2c"]],
+        keyframe_ids=list(payload["keyframe_ids"]),
+        next_frame=int(payload["frame_index"]),
+        scene_radius=float(payload["scene_radius"]),
+        rng_state=payload["rng_state"],
+        stats=list(payload.get("stats", [])),
+    )
+    return state, payload.get("config", {})
+
+
+def frame_tensors(frame, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)).to(device)
+    depth = torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)).to(device)
+    if not (torch.isfinite(rgb).all() and torch.isfinite(depth).all()):
+        raise ValueError(f"frame {frame.index}: colour or depth contains NaN/inf")
+    return rgb, depth
+
+
+@dataclass
+class SLAMResult:
+    out_dir: Path
+    gmap: GaussianMap
+    est_c2w: np.ndarray  # [T, 4, 4]
+    metrics: dict
+
+
+def _gt_w2c0(ds: RGBDDataset) -> torch.Tensor:
+    """World frame = the first frame's ground-truth pose when known (so trajectories are
+    comparable directly), else the first camera."""
+    gt = ds.gt_c2w()
+    if gt is None:
+        return torch.eye(4)
+    return torch.linalg.inv(torch.from_numpy(gt[0]).double()).float()
+
+
+def run_slam(
+    cfg: SLAMConfig,
+    out_dir: str | Path,
+    data_root: str | Path | None = None,
+    max_frames: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> SLAMResult:
+    """Run the whole pipeline and write the output folder.
+
+    Args:
+        cfg: the configuration.
+        out_dir: output folder (created).
+        data_root: overrides cfg.data.root.
+        max_frames: process at most this many frames.
+        resume: continue from out_dir/checkpoint.pt.
+        progress: show a progress bar.
+        stop_after: stop (after checkpointing) once this many frames are processed, without the
+            final evaluation; used to test resuming.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = choose_device(cfg.device)
+    ds = open_sequence(cfg, data_root, progress)
+    K = ds.intrinsics
+    n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)
+    settings = RenderSettings(check_inputs=False)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    ckpt_path = out / CHECKPOINT_NAME
+
+    if resume:
+        state, saved_cfg = load_checkpoint(ckpt_path, device)
+        if saved_cfg and saved_cfg != config_to_dict(cfg):
+            tqdm.write(f"warning: resuming {ckpt_path} with a config that differs from the one it was written with")
+        gen.set_state(state.rng_state)
+    else:
+        state = None
+    (out / "config.yaml").write_text(__import__("yaml").safe_dump(config_to_dict(cfg), sort_keys=False))
+
+    keyframes: list[Keyframe] = []
+    if state is not None:
+        for i in state.keyframe_ids:
+            rgb, depth = frame_tensors(ds[i], device)
+            keyframes.append(Keyframe(i, state.w2c[i], rgb, depth))
+
+    bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
+               dynamic_ncols=True)
+    t_start = time.perf_counter()
+    start_frame = state.next_frame if state else 0
+    for i in range(start_frame, n_frames):
+        frame = ds[i]
+        rgb, depth = frame_tensors(frame, device)
+        t0 = time.perf_counter()
+        if not bool((depth > 0).any()):
+            raise ValueError(f"frame {i} ({ds.name}): no valid depth pixel; cannot track or map it")
+        if i == 0:
+            w2c = _gt_w2c0(ds).to(device)
+            from stamics_warp.render import check_render_inputs  # validate once, loudly
+
+            gmap = initial_map(rgb, depth, w2c, K, cfg.init)
+            check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
+            scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
+            state = SLAMState(gmap=gmap, w2c=[w2c], keyframe_ids=[], next_frame=0, scene_radius=scene_radius,
+                              rng_state=gen.get_state())
+            track_stats = {"iters": 0, "loss": 0.0}
+        else:
+            prev = state.w2c[i - 1]
+            init = constant_velocity(prev, state.w2c[i - 2]) if (cfg.tracking.constant_velocity and i >= 2) else prev
+            if cfg.tracking.use_gt_pose and frame.c2w is not None:
+                w2c = torch.linalg.inv(torch.from_numpy(frame.c2w).double()).float().to(device)
+                track_stats = {"iters": 0, "loss": 0.0}
+            else:
+                res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings)
+                w2c = res.w2c
+                track_stats = {"iters": res.iterations, "loss": res.loss}
+            if not bool(torch.isfinite(w2c).all()):
+                raise SLAMDiverged(f"frame {i}: tracking produced a non-finite pose; last good checkpoint: {ckpt_path}")
+            step = float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(prev)[:3, 3]).norm())
+            if step > cfg.tracking.max_step_m:
+                raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
+            state.w2c.append(w2c)
+        t_track = time.perf_counter() - t0
+
+        # densify, then map over the current frame and its best-overlapping keyframes
+        added = 0
+        if i > 0:
+            state.gmap, added = densify(state.gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
+        current = Keyframe(i, w2c, rgb, depth)
+        map_stats = {"loss": float("nan")}
+        if i % cfg.mapping.every == 0:
+            overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
+            chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
+            mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen)
+            map_stats = {"loss": mres.loss}
+            state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
+            if not map_is_finite(state.gmap):
+                raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")
+        if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
+            keyframes.append(current)
+            state.keyframe_ids.append(i)
+        dt = time.perf_counter() - t0
+        state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
+                            "tracking_s": t_track, "frame_s": dt, "gaussians": len(state.gmap), "added": added,
+                            "mapping_loss": map_stats["loss"]})
+        state.next_frame = i + 1
+        state.rng_state = gen.get_state()
+        bar.update(1)
+        bar.set_postfix(track_it=track_stats["iters"], track_loss=f"{track_stats['loss']:.3g}",
+                        gaussians=len(state.gmap), fps=f"{(i + 1 - start_frame) / (time.perf_counter() - t_start):.2f}")
+        done = state.next_frame
+        if done % cfg.output.checkpoint_every == 0 or done == n_frames or (stop_after is not None and done >= stop_after):
+            save_checkpoint(ckpt_path, state, cfg, ds)
+        if stop_after is not None and done >= stop_after and done < n_frames:
+            bar.close()
+            return SLAMResult(out, state.gmap, _c2w(state.w2c), {})
+    bar.close()
+
+    from stamics_warp.outputs import write_outputs
+
+    metrics = write_outputs(out, cfg, ds, state, n_frames, device, settings, progress)
+    return SLAMResult(out, state.gmap, _c2w(state.w2c), metrics)
+
+
+def _c2w(w2c: list[torch.Tensor]) -> np.ndarray:
+    return np.stack([np.linalg.inv(w.detach().cpu().double().numpy()) for w in w2c]) if w2c else np.zeros((0, 4, 4))

@@ -1,0 +1,107 @@
+"""Camera tracking: optimise the pose of a new frame with the map fixed.
+
+Loss (SplaTAM, the paper's geometric part): sum over pixels with valid depth and silhouette above
+a threshold of w_d |D - D_obs| + w_c |C - C_obs|, depth outliers (error above k x the median)
+excluded. The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the
+lowest-loss pose over the iterations is kept, and iterations stop once the loss stops improving.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.config import TrackingConfig
+from stamics_warp.gaussians import GaussianMap
+from stamics_warp.render import RenderSettings, render_map
+
+
+@dataclass
+class TrackingResult:
+    """Outcome of tracking one frame.
+
+    Attributes:
+        w2c: [4, 4] best world-to-camera found.
+        loss: its loss; iterations: how many ran; initial_loss: loss at the initial pose.
+    """
+
+    w2c: torch.Tensor
+    loss: float
+    initial_loss: float
+    iterations: int
+
+
+def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor:
+    """Masked, summed L1 of depth and colour. rgb [H, W, 3], depth [H, W]."""
+    mask = (depth > 0) & (out.silhouette.detach() > cfg.silhouette_threshold)
+    depth_err = (out.depth - depth).abs()
+    if cfg.outlier_factor > 0 and bool(mask.any()):
+        median = depth_err.detach()[mask].median()
+        mask = mask & (depth_err.detach() < cfg.outlier_factor * median.clamp_min(1e-6))
+    color_err = (out.color - rgb).abs().sum(-1)
+    return cfg.depth_weight * depth_err[mask].sum() + cfg.color_weight * color_err[mask].sum()
+
+
+def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(quaternion w, x, y, z [4], translation [3]) of a [4, 4] pose."""
+    from stamics_warp.camera import rotmat_to_quat
+
+    q = torch.tensor(rotmat_to_quat(w2c[:3, :3].detach().cpu().double().numpy()), dtype=torch.float32)
+    return q.to(w2c.device), w2c[:3, 3].detach().clone().float()
+
+
+def constant_velocity(prev: torch.Tensor, prev2: torch.Tensor) -> torch.Tensor:
+    """Predicted w2c from the two previous ones: same relative motion again."""
+    delta = prev @ torch.linalg.inv(prev2)
+    return delta @ prev
+
+
+def track_frame(
+    gmap: GaussianMap,
+    rgb: torch.Tensor,
+    depth: torch.Tensor,
+    intrinsics: Intrinsics,
+    init_w2c: torch.Tensor,
+    cfg: TrackingConfig,
+    settings: RenderSettings,
+) -> TrackingResult:
+    """Optimise the world-to-camera pose of one frame against the fixed map.
+
+    Args:
+        gmap: the map (not modified).
+        rgb: [H, W, 3] observed colour; depth: [H, W] observed depth (0 = none).
+        intrinsics: the camera; init_w2c: [4, 4] initial pose.
+    Returns:
+        TrackingResult with the best pose.
+    """
+    q0, t0 = quat_trans_from_w2c(init_w2c)
+    q = q0.clone().requires_grad_(True)
+    t = t0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}], eps=1e-15)
+    frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
+                         instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
+    best_loss, best_w2c = float("inf"), init_w2c.detach().clone()
+    initial_loss = float("nan")
+    since_best = 0
+    it = 0
+    for it in range(1, cfg.iters + 1):
+        w2c = pose_matrix(q / q.norm(), t)
+        loss = tracking_loss(render_map(frozen, w2c, intrinsics, settings), rgb, depth, cfg)
+        value = float(loss.detach())
+        if not torch.isfinite(loss.detach()):
+            break  # the best pose so far stands; slam.py checks it
+        if it == 1:
+            initial_loss = value
+        if value < best_loss * (1.0 - cfg.early_stop_rel):
+            since_best = 0
+        else:
+            since_best += 1
+        if value < best_loss:
+            best_loss, best_w2c = value, w2c.detach().clone()
+        if cfg.early_stop_patience and since_best >= cfg.early_stop_patience:
+            break
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return TrackingResult(w2c=best_w2c, loss=best_loss, initial_loss=initial_loss, iterations=it)
