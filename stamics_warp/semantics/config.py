@@ -1,0 +1,206 @@
+"""Configuration of the semantic front end (segmenter, encoder, consistency graph)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from enum import Enum
+from typing import Any
+
+
+class SegmenterKind(str, Enum):
+    """Which segmenter turns a frame into 2D masks."""
+
+    RGBD = "rgbd"  # weight-free: depth/normal/colour graph segmentation (the default)
+    GT = "gt"  # the dataset's own instance masks (Frame.instance_ids)
+    SAM = "sam"  # segment-anything automatic mask generator (checkpoint required)
+    SAM2 = "sam2"  # sam2 automatic mask generator (config + checkpoint required)
+
+
+class EncoderKind(str, Enum):
+    """Which encoder turns a masked region into a latent feature."""
+
+    HANDCRAFTED = "handcrafted"  # weight-free colour / shape / 3D-position feature (the default)
+    CLIP = "clip"  # an OpenAI CLIP checkpoint, run through open_clip
+    OPENCLIP = "openclip"  # an open_clip checkpoint
+
+
+class EdgeMode(str, Enum):
+    """How edges of the consistency graph are drawn between masks of two frames."""
+
+    THRESHOLD = "threshold"  # every pair with cos >= tau (the paper's literal rule)
+    MUTUAL_BEST = "mutual_best"  # cos >= tau and mutual best match between the two frames
+
+
+@dataclass
+class RGBDSegmenterConfig:
+    """Weight-free RGB-D segmenter (see segment_rgbd.py for the method).
+
+    Attributes:
+        working_width: the image is downsampled by an integer factor to about this width (masks
+            are upsampled back); thin slivers at the image border need it near 320.
+        depth_jump: relative depth step |dz| / z that cuts two neighbouring pixels apart.
+        concave_angle_deg: normal change (degrees) that cuts where the surface bends concavely.
+        normal_window: half-size (pixels, at working resolution) of the normal estimation stencil.
+        colour_edge: Lab distance (CIE76) between the mean colours of the windows either side of
+            a pixel that cuts there.
+        colour_window: half-size (pixels, working resolution) of those windows.
+        merge_colour: Lab distance of region means below which adjacent fragments merge
+            across a boundary that is neither a depth jump nor concave.
+        plane_thickness: metres; a fragment whose points lie within this (std) of a plane is planar.
+        plane_angle_deg / plane_offset: two planar fragments within this angle and offset
+            (metres) lie on one plane and merge across a colour-only border.
+        min_area_frac: masks smaller than this fraction of the image are dropped.
+        max_depth: metres; farther pixels are ignored (unreliable depth).
+        max_area_frac: masks larger than this fraction of the image are dropped (walls, floors
+            seen as one region are kept only below it).
+    """
+
+    working_width: int = 320
+    depth_jump: float = 0.04
+    concave_angle_deg: float = 20.0
+    normal_window: int = 2
+    colour_edge: float = 28.0
+    colour_window: int = 4
+    merge_colour: float = 10.0
+    plane_thickness: float = 0.015
+    plane_angle_deg: float = 10.0
+    plane_offset: float = 0.03
+    min_area_frac: float = 0.002
+    max_depth: float = 10.0
+    max_area_frac: float = 1.0
+
+
+@dataclass
+class HandcraftedEncoderConfig:
+    """Weight-free region feature (see features.py).
+
+    The feature is a concatenation of unit blocks scaled by sqrt(weight), so the cosine of two
+    features is the weighted mean of the block cosines.
+
+    Attributes:
+        colour_weight / shape_weight / position_weight: block weights (normalised to sum 1).
+        colour_bins: bins per axis of the soft a*b* chroma histogram (plus as many L* bins).
+        position_sigma: metres; two centroids this far apart have position cosine exp(-1/2).
+        shape_sigma: log-metres; scale of the 3D-extent kernel.
+        rff_dim: random Fourier feature width of the position and shape kernels.
+        seed: seed of the random Fourier features (fixed so features are comparable across runs).
+    """
+
+    colour_weight: float = 0.35
+    shape_weight: float = 0.15
+    position_weight: float = 0.5
+    colour_bins: int = 8
+    position_sigma: float = 0.25
+    shape_sigma: float = 0.35
+    rff_dim: int = 256
+    seed: int = 0
+
+
+@dataclass
+class SemanticsConfig:
+    """Everything the semantic front end needs.
+
+    Attributes:
+        segmenter: which segmenter makes the masks.
+        encoder: which encoder makes the per-mask features.
+        tau: cosine similarity at or above which two masks of different frames are joined.
+        score_threshold: consistency score a node must exceed to count as consistent (2/3).
+        match_threshold: cosine a mask needs to an instance's memory to take its id; None = tau.
+        window_size: frames per consistency window.
+        anchor_frames: frames of the previous window kept as fixed-label anchors in the next.
+        edge_mode: how graph edges are drawn (see EdgeMode).
+        merge_labels: merge two labels whose nodes never share a frame and are mutually
+            consistent (a duplicate id of one object).
+        window_matching: per-frame labels also match the masks of the open window's earlier
+            frames (not only the instances committed before the window).
+        memory_size: features kept per instance (a FIFO memory bank) for matching.
+        min_mask_area: masks with fewer pixels are dropped (with a warning naming the frame).
+        device: torch device of the graph and of the network backends.
+        num_threads: torch CPU threads while the front end runs (its tensors are small; more
+            threads only spin on a busy machine); None leaves torch's setting alone. Use None
+            with the network backends on the CPU.
+        use_pose: use the frame's camera pose (c2w) for the 3D-position block of the
+            handcrafted feature.
+        sam_checkpoint / sam_model_type: segment-anything weights and architecture.
+        sam2_checkpoint / sam2_config: sam2 weights and its model yaml (a path, or the name of
+            a config shipped with sam2 such as "configs/sam2.1/sam2.1_hiera_t.yaml").
+        clip_checkpoint / clip_model: open_clip weights file and model name ("ViT-B-32").
+        points_per_side / pred_iou_thresh / stability_score_thresh: automatic mask generator knobs.
+        crop_padding: fraction of the box added on each side when cropping a mask for CLIP.
+    """
+
+    segmenter: SegmenterKind = SegmenterKind.RGBD
+    encoder: EncoderKind = EncoderKind.HANDCRAFTED
+    tau: float = 0.8
+    score_threshold: float = 2.0 / 3.0
+    match_threshold: float | None = None
+    window_size: int = 10
+    anchor_frames: int = 2
+    edge_mode: EdgeMode = EdgeMode.MUTUAL_BEST
+    merge_labels: bool = True
+    window_matching: bool = True
+    memory_size: int = 16
+    min_mask_area: int = 64
+    device: str = "cpu"
+    num_threads: int | None = 1
+    use_pose: bool = True
+    rgbd: RGBDSegmenterConfig = field(default_factory=RGBDSegmenterConfig)
+    handcrafted: HandcraftedEncoderConfig = field(default_factory=HandcraftedEncoderConfig)
+    sam_checkpoint: str | None = None
+    sam_model_type: str = "vit_b"
+    sam2_checkpoint: str | None = None
+    sam2_config: str = "configs/sam2.1/sam2.1_hiera_t.yaml"
+    clip_checkpoint: str | None = None
+    clip_model: str = "ViT-B-32"
+    points_per_side: int = 32
+    pred_iou_thresh: float = 0.88
+    stability_score_thresh: float = 0.95
+    crop_padding: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.segmenter = SegmenterKind(self.segmenter)
+        self.encoder = EncoderKind(self.encoder)
+        self.edge_mode = EdgeMode(self.edge_mode)
+        if isinstance(self.rgbd, dict):
+            self.rgbd = _from_dict(RGBDSegmenterConfig, self.rgbd, "semantics.rgbd")
+        if isinstance(self.handcrafted, dict):
+            self.handcrafted = _from_dict(HandcraftedEncoderConfig, self.handcrafted, "semantics.handcrafted")
+        if not -1.0 <= self.tau <= 1.0:
+            raise ValueError(f"semantics.tau must be a cosine in [-1, 1], got {self.tau}")
+        if not 0.0 <= self.score_threshold < 1.0:
+            raise ValueError(f"semantics.score_threshold must be in [0, 1), got {self.score_threshold}")
+        if self.window_size < 1:
+            raise ValueError(f"semantics.window_size must be >= 1, got {self.window_size}")
+        if not 0 <= self.anchor_frames < max(self.window_size, 1) + 1:
+            raise ValueError(f"semantics.anchor_frames must be in [0, window_size], got {self.anchor_frames}")
+        if self.memory_size < 1:
+            raise ValueError(f"semantics.memory_size must be >= 1, got {self.memory_size}")
+
+    @property
+    def match_tau(self) -> float:
+        """Cosine needed to take an existing instance's id."""
+        return self.tau if self.match_threshold is None else float(self.match_threshold)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "SemanticsConfig":
+        """Build from a (YAML) mapping; unknown keys raise ValueError naming them."""
+        return _from_dict(cls, data, "semantics")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain mapping (enums as their string values), suitable for YAML/JSON."""
+        out = asdict(self)
+        for key, value in out.items():
+            if isinstance(value, Enum):
+                out[key] = value.value
+        return out
+
+
+def _from_dict(cls, data: dict[str, Any], where: str):
+    if data is None:
+        return cls()
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys are {sorted(known)}")
+    return cls(**data)

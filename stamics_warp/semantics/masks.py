@@ -1,0 +1,106 @@
+"""Mask sets: validation, instance maps and the per-frame result type."""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class FrameSemantics:
+    """What the front end knows about one frame.
+
+    Attributes:
+        frame_index: the frame's index.
+        masks: [M, H, W] bool masks (M may be 0).
+        features: [M, D] float32 unit features of the masks.
+        labels: [M] int64 instance id of every mask (> 0).
+        instance_map: [H, W] int32 per-pixel instance id, 0 = no mask. With ``updated`` False these
+            are the per-frame labels; with True the consistency-graph labels S_updated.
+        updated: whether ``labels`` went through the window's consistency update.
+        scores: [M] float32 consistency scores (NaN: no neighbour or not yet updated).
+    """
+
+    frame_index: int
+    masks: torch.Tensor
+    features: torch.Tensor
+    labels: torch.Tensor
+    instance_map: np.ndarray
+    updated: bool = False
+    scores: torch.Tensor | None = None
+
+
+def validate_masks(masks: torch.Tensor | np.ndarray, height: int, width: int, frame_index: int, min_area: int = 1) -> torch.Tensor:
+    """Check a mask stack and drop empty/tiny masks with a warning naming the frame.
+
+    Args:
+        masks: [M, H, W] bool-like.
+        height, width: the frame's size.
+        frame_index: for messages.
+        min_area: masks with fewer pixels are dropped.
+    Returns:
+        [M', H, W] bool tensor.
+    """
+    m = torch.as_tensor(masks)
+    if m.ndim != 3:
+        raise ValueError(f"frame {frame_index}: masks must be [M, H, W], got shape {tuple(m.shape)}")
+    if tuple(m.shape[1:]) != (height, width):
+        raise ValueError(
+            f"frame {frame_index}: masks are {m.shape[2]}x{m.shape[1]} but the frame is {width}x{height}"
+        )
+    m = m.bool()
+    if m.shape[0] == 0:
+        return m
+    area = m.flatten(1).sum(1)
+    keep = area >= max(min_area, 1)
+    if not bool(keep.all()):
+        n_empty = int((area == 0).sum())
+        n_small = int((~keep).sum()) - n_empty
+        warnings.warn(
+            f"frame {frame_index}: dropped {n_empty} empty and {n_small} masks under {min_area} px",
+            stacklevel=2,
+        )
+        m = m[keep]
+    return m
+
+
+def paint_instance_map(masks: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
+    """Per-pixel ids from possibly overlapping masks; a smaller mask wins where they overlap.
+
+    Args:
+        masks: [M, H, W] bool.
+        labels: [M] int ids.
+    Returns:
+        [H, W] int32, 0 where no mask.
+    """
+    h, w = masks.shape[1:]
+    out = np.zeros((h, w), dtype=np.int32)
+    if masks.shape[0] == 0:
+        return out
+    area = masks.flatten(1).sum(1)
+    order = torch.argsort(area, descending=True)  # paint large first so small ones stay visible
+    m = masks[order].cpu().numpy()
+    lab = labels[order].cpu().numpy().astype(np.int32)
+    for mi, li in zip(m, lab):
+        out[mi] = li
+    return out
+
+
+def masks_from_instance_map(ids: np.ndarray, min_area: int = 1) -> tuple[torch.Tensor, np.ndarray]:
+    """One mask per non-zero id of an instance map.
+
+    Args:
+        ids: [H, W] int.
+        min_area: ids covering fewer pixels are skipped.
+    Returns:
+        masks [M, H, W] bool and the ids [M] they came from.
+    """
+    ids = np.asarray(ids)
+    uniq, counts = np.unique(ids[ids != 0], return_counts=True)
+    uniq = uniq[counts >= min_area]
+    if uniq.size == 0:
+        return torch.zeros((0,) + ids.shape, dtype=torch.bool), uniq
+    masks = torch.from_numpy(ids[None] == uniq[:, None, None])
+    return masks, uniq
