@@ -12,12 +12,13 @@ tracking:
   lr_translation: 0.002
   depth_weight: 1.0
   color_weight: 0.5
-  silhouette_threshold: 0.99
+  silhouette_threshold: 0.9
   outlier_factor: 10.0
   early_stop_patience: 10
   early_stop_rel: 0.0001
 mapping:
   iters: 60
+  first_frame_iters: 100
   every: 1
   keyframe_every: 5
   window: 24

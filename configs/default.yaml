@@ -9,7 +9,11 @@ data:
   scene_width: 200
   scene_height: 150
 tracking:
-  iters: 30
+  # Faster rotation, slower translation than SplaTAM's Replica rates: at this resolution
+  # translation absorbed the rotation first and needed ~200 iterations to undo it (measured).
+  iters: 40
+  lr_rotation: 0.002
+  lr_translation: 0.001
 mapping:
   iters: 20
   window: 10

@@ -67,7 +67,9 @@ class InitConfig:
     Attributes:
         pixel_stride: one Gaussian every ``pixel_stride`` pixels in each direction.
         opacity: initial opacity of new Gaussians.
-        radius_scale: radius = radius_scale * depth / mean focal length (1 = one pixel std).
+        radius_scale: radius = radius_scale * depth / mean focal length (1 = one pixel std, as
+            SplaTAM; 0.5 measured better here: wider Gaussians blend neighbouring depths
+            front-to-back and bias the surface towards the camera).
     """
 
     pixel_stride: int = 1
@@ -83,7 +85,9 @@ class TrackingConfig:
         iters: largest number of iterations per frame.
         lr_rotation, lr_translation: Adam learning rates of the quaternion and translation.
         depth_weight, color_weight: loss weights (L1, summed over pixels).
-        silhouette_threshold: only pixels this well explained by the map enter the loss.
+        silhouette_threshold: only pixels this well covered by the map enter the loss (depth and
+            colour are compared after dividing by the silhouette, so 0.9 suffices; SplaTAM
+            compares raw sums at 0.99).
         outlier_factor: pixels whose depth error exceeds this times the median are ignored
             (0 disables).
         early_stop_patience: stop when the loss has not improved for this many iterations
@@ -99,7 +103,7 @@ class TrackingConfig:
     lr_translation: float = 2e-3
     depth_weight: float = 1.0
     color_weight: float = 0.5
-    silhouette_threshold: float = 0.99
+    silhouette_threshold: float = 0.9
     outlier_factor: float = 10.0
     early_stop_patience: int = 10
     early_stop_rel: float = 1e-4
@@ -114,18 +118,24 @@ class MappingConfig:
 
     Attributes:
         iters: iterations per mapped frame.
+        first_frame_iters: iterations on the first frame, whose map must become opaque before
+            anything can be tracked against it.
         every: map every this many frames.
         keyframe_every: add a keyframe every this many frames.
         window: frames optimised together: the current one plus the best-overlapping keyframes.
         overlap_samples: pixels sampled for keyframe overlap.
         lr_means, lr_colors, lr_opacity, lr_log_radii, lr_features: Adam learning rates.
         depth_weight, color_weight, ssim_weight: depth L1 + color_weight * ((1 - s) L1 + s (1 - SSIM)).
+            Depth is the silhouette-normalised rendered depth.
+        silhouette_weight: weight of mean(1 - silhouette) over valid-depth pixels, which keeps
+            observed surfaces opaque (the normalised depth alone does not ask for opacity).
         prune_opacity: Gaussians below this opacity are removed after mapping a frame.
         prune_radius_factor: Gaussians larger than this times the scene radius are removed.
         scene_radius_divisor: scene radius = max first-frame depth / this.
     """
 
     iters: int = 60
+    first_frame_iters: int = 100
     every: int = 1
     keyframe_every: int = 5
     window: int = 24
@@ -138,6 +148,7 @@ class MappingConfig:
     depth_weight: float = 1.0
     color_weight: float = 0.5
     ssim_weight: float = 0.2
+    silhouette_weight: float = 1.0
     prune_opacity: float = 0.005
     prune_radius_factor: float = 0.1
     scene_radius_divisor: float = 3.0

@@ -77,12 +77,17 @@ def densify(
 
 def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig) -> torch.Tensor:
     valid = depth > 0
-    depth_l1 = (out.depth - depth).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
+    # Silhouette-normalised depth, as in tracking: with the raw sum the cheapest fix for a
+    # not-yet-opaque surface is to push its Gaussians back, which biases the geometry.
+    rendered = out.depth / out.silhouette.clamp_min(1e-3)
+    depth_l1 = (rendered - depth).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
     color_l1 = (out.color - rgb).abs().mean()
     color = (1.0 - cfg.ssim_weight) * color_l1
     if cfg.ssim_weight > 0:
         color = color + cfg.ssim_weight * (1.0 - ssim(out.color.clamp(0, 1), rgb))
-    return cfg.depth_weight * depth_l1 + cfg.color_weight * color
+    # Observed surfaces are opaque: pull the silhouette to 1 where depth was measured.
+    coverage = (1.0 - out.silhouette)[valid].mean() if bool(valid.any()) else out.silhouette.sum() * 0
+    return cfg.depth_weight * depth_l1 + cfg.color_weight * color + cfg.silhouette_weight * coverage
 
 
 @dataclass
@@ -98,14 +103,17 @@ def map_frames(
     cfg: MappingConfig,
     settings: RenderSettings,
     generator: torch.Generator,
+    iters: int | None = None,
 ) -> MappingResult:
-    """Optimise the map in place over ``frames`` (the current frame last), poses fixed."""
+    """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
+    ``iters`` iterations (default ``cfg.iters``)."""
+    iters = cfg.iters if iters is None else iters
     params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
     lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
            "colors": cfg.lr_colors, "features": cfg.lr_features}
     opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in PARAM_NAMES if params[n].numel()], eps=1e-15)
     loss_value = float("nan")
-    for _ in range(cfg.iters):
+    for _ in range(iters):
         kf = frames[int(torch.randint(0, len(frames), (1,), generator=generator))]
         out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
                      params["features"], kf.w2c, intrinsics, settings)
@@ -116,7 +124,7 @@ def map_frames(
         opt.step()
     for name in PARAM_NAMES:
         setattr(gmap, name, params[name].detach())
-    return MappingResult(loss=loss_value, iterations=cfg.iters)
+    return MappingResult(loss=loss_value, iterations=iters)
 
 
 def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[GaussianMap, int]:

@@ -121,7 +121,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                      "resolution": f"{ds.intrinsics.width}x{ds.intrinsics.height}", "device": str(device)}
     gt = None
     if gt_all is not None:
-        gt = gt_all[:n]
+        # Ground truth re-expressed in the run's world frame, the first camera.
+        gt = np.linalg.inv(gt_all[0]) @ gt_all[:n]
         if np.all(np.isfinite(gt)):
             write_tum(out / "traj_gt.txt", timestamps, gt)
             if n >= 2:

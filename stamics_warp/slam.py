@@ -137,15 +137,6 @@ class SLAMResult:
     metrics: dict
 
 
-def _gt_w2c0(ds: RGBDDataset) -> torch.Tensor:
-    """World frame = the first frame's ground-truth pose when known (so trajectories are
-    comparable directly), else the first camera."""
-    gt = ds.gt_c2w()
-    if gt is None:
-        return torch.eye(4)
-    return torch.linalg.inv(torch.from_numpy(gt[0]).double()).float()
-
-
 def run_slam(
     cfg: SLAMConfig,
     out_dir: str | Path,
@@ -203,7 +194,10 @@ def run_slam(
         if not bool((depth > 0).any()):
             raise ValueError(f"frame {i} ({ds.name}): no valid depth pixel; cannot track or map it")
         if i == 0:
-            w2c = _gt_w2c0(ds).to(device)
+            # World frame = the first camera (as SplaTAM): with a far-away origin the quaternion
+            # and translation of world-to-camera couple (a small rotation moves the camera
+            # centre by |t| x angle) and tracking drifts (measured: 1.6 cm on a 0.2 cm step).
+            w2c = torch.eye(4, device=device)
             from stamics_warp.render import check_render_inputs  # validate once, loudly
 
             gmap = initial_map(rgb, depth, w2c, K, cfg.init)
@@ -216,7 +210,8 @@ def run_slam(
             prev = state.w2c[i - 1]
             init = constant_velocity(prev, state.w2c[i - 2]) if (cfg.tracking.constant_velocity and i >= 2) else prev
             if cfg.tracking.use_gt_pose and frame.c2w is not None:
-                w2c = torch.linalg.inv(torch.from_numpy(frame.c2w).double()).float().to(device)
+                rel = np.linalg.inv(frame.c2w) @ ds[0].c2w  # ground truth relative to the first camera
+                w2c = torch.from_numpy(rel).float().to(device)
                 track_stats = {"iters": 0, "loss": 0.0}
             else:
                 res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings)
@@ -239,7 +234,8 @@ def run_slam(
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
-            mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen)
+            mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen,
+                              iters=cfg.mapping.first_frame_iters if i == 0 else None)
             map_stats = {"loss": mres.loss}
             state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
             if not map_is_finite(state.gmap):

@@ -2,7 +2,7 @@
 
 Loss (SplaTAM, the paper's geometric part): sum over pixels with valid depth and silhouette above
 a threshold of w_d |D - D_obs| + w_c |C - C_obs|, depth outliers (error above k x the median)
-excluded. The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the
+excluded; the pixel set is fixed at the initial pose, and D and C are divided by the silhouette. The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the
 lowest-loss pose over the iterations is kept, and iterations stop once the loss stops improving.
 """
 from __future__ import annotations
@@ -32,14 +32,28 @@ class TrackingResult:
     iterations: int
 
 
-def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor:
-    """Masked, summed L1 of depth and colour. rgb [H, W, 3], depth [H, W]."""
+def tracking_mask(out, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor:
+    """[H, W] pixels that enter the tracking loss: valid depth, well covered by the map, and not
+    depth outliers (error above ``outlier_factor`` x the median)."""
     mask = (depth > 0) & (out.silhouette.detach() > cfg.silhouette_threshold)
-    depth_err = (out.depth - depth).abs()
     if cfg.outlier_factor > 0 and bool(mask.any()):
-        median = depth_err.detach()[mask].median()
-        mask = mask & (depth_err.detach() < cfg.outlier_factor * median.clamp_min(1e-6))
-    color_err = (out.color - rgb).abs().sum(-1)
+        err = (out.depth.detach() / out.silhouette.detach().clamp_min(1e-3) - depth).abs()
+        mask = mask & (err < cfg.outlier_factor * err[mask].median().clamp_min(1e-6))
+    return mask
+
+
+def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig,
+                  mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Summed L1 of depth and colour over ``mask`` (default: ``tracking_mask``).
+
+    rgb [H, W, 3], depth [H, W]. Depth and colour are divided by the silhouette first: the raw
+    sums are short by (1 - silhouette), a bias that pulls the pose wherever coverage is partial.
+    """
+    if mask is None:
+        mask = tracking_mask(out, depth, cfg)
+    sil = out.silhouette.clamp_min(1e-3)
+    depth_err = (out.depth / sil - depth).abs()
+    color_err = (out.color / sil.unsqueeze(-1) - rgb).abs().sum(-1)
     return cfg.depth_weight * depth_err[mask].sum() + cfg.color_weight * color_err[mask].sum()
 
 
@@ -85,9 +99,16 @@ def track_frame(
     initial_loss = float("nan")
     since_best = 0
     it = 0
+    mask = None
     for it in range(1, cfg.iters + 1):
         w2c = pose_matrix(q / q.norm(), t)
-        loss = tracking_loss(render_map(frozen, w2c, intrinsics, settings), rgb, depth, cfg)
+        out = render_map(frozen, w2c, intrinsics, settings)
+        if mask is None:
+            # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
+            # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
+            # off a perfect map of the frame itself until no pixel was left).
+            mask = tracking_mask(out, depth, cfg)
+        loss = tracking_loss(out, rgb, depth, cfg, mask)
         value = float(loss.detach())
         if not torch.isfinite(loss.detach()):
             break  # the best pose so far stands; slam.py checks it

@@ -22,3 +22,9 @@ def shared_data() -> Path:
     if not root.is_dir():
         pytest.skip(f"shared RGB-D data not found at {root} (set STAMICS_DATA)")
     return root
+
+# Warp runs CPU kernels on one thread; torch's OpenMP workers only spin between them, and on a
+# loaded 2-core machine that spinning made small tensor ops 50x slower (measured). One thread.
+import torch  # noqa: E402
+
+torch.set_num_threads(1)

@@ -217,10 +217,14 @@ def gaussian_window(window: int, sigma: float, dtype: torch.dtype = torch.float6
 
 def _blur_valid(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     """Separable Gaussian filtering without padding. x: [B, C, H, W] -> [B, C, H-w+1, W-w+1]."""
-    c = x.shape[1]
+    b, c, h, w = x.shape
     n = g.numel()
-    x = F.conv2d(x, g.view(1, 1, n, 1).expand(c, 1, n, 1), groups=c)
-    return F.conv2d(x, g.view(1, 1, 1, n).expand(c, 1, 1, n), groups=c)
+    # Channels folded into the batch: one single-channel convolution is many times faster on
+    # the CPU than a grouped one (forward and backward), which matters inside the mapping loss.
+    x = x.reshape(b * c, 1, h, w)
+    x = F.conv2d(x, g.view(1, 1, n, 1))
+    x = F.conv2d(x, g.view(1, 1, 1, n))
+    return x.reshape(b, c, x.shape[-2], x.shape[-1])
 
 
 def _ssim_cs(x: torch.Tensor, y: torch.Tensor, g: torch.Tensor, max_val: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,48 @@
+#!/usr/bin/env python
+"""Re-evaluate a finished (or interrupted) reconstruct output folder.
+
+    python scripts/evaluate.py outputs/default [--data FOLDER] [--device cpu]
+
+Reads OUT/checkpoint.pt and OUT/config.yaml, renders the map at every estimated pose, and
+rewrites OUT/metrics.json, the trajectories and the pictures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", help="output folder of scripts/reconstruct.py")
+    ap.add_argument("--data", default=None, help="sequence folder (default: the one in OUT/config.yaml)")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+
+    from stamics_warp.config import ConfigError, load_config
+    from stamics_warp.outputs import evaluate_run
+    from stamics_warp.slam import CHECKPOINT_NAME, choose_device, load_checkpoint, open_sequence
+
+    out = Path(args.out)
+    try:
+        if not (out / "config.yaml").is_file():
+            raise FileNotFoundError(f"{out / 'config.yaml'} not found: is {out} a reconstruct output folder?")
+        cfg = load_config(out / "config.yaml")
+        device = choose_device(args.device)
+        state, _ = load_checkpoint(out / CHECKPOINT_NAME, device)
+        ds = open_sequence(cfg, args.data, progress=not args.no_progress)
+        metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress=not args.no_progress)
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

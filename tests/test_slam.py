@@ -1,0 +1,105 @@
+"""End-to-end SLAM on a small generated scene (CPU): accuracy against ground truth, resuming,
+outputs, and failure modes."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stamics_warp.config import load_config
+from stamics_warp.data.generated import SceneSpec, generate_scene
+from stamics_warp.eval.trajectory import read_tum
+from stamics_warp.slam import run_slam
+
+FRAMES = 6
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("scene") / "small"
+    generate_scene(root, SceneSpec(seed=3, num_frames=FRAMES, width=96, height=72))
+    return root
+
+
+SCENE_KEYS = (f"data.scene_frames={FRAMES}", "data.scene_width=96", "data.scene_height=72", "data.scene_seed=3")
+
+
+def small_config(scene: Path, *extra: str):
+    return load_config("default", [f"data.root={scene}", *SCENE_KEYS, "device=cpu", "mapping.iters=12",
+                                   "output.checkpoint_every=2", "output.export_usd=false", *extra])
+
+
+@pytest.fixture(scope="module")
+def full_run(small_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "full"
+    return run_slam(small_config(small_scene), out, progress=False)
+
+
+def test_tracks_within_tolerance_of_ground_truth(full_run):
+    from stamics_warp.eval.trajectory import ate
+
+    m = full_run.metrics
+    assert m["frames"] == FRAMES
+    # 96x72 pixels, 40 tracking iterations: 0.1 cm measured; the tolerance is 0.25 cm, and well
+    # under what a camera that never moved would score (the truth moves about 1.2 cm).
+    _, gt = read_tum(full_run.out_dir / "traj_gt.txt")
+    static = ate(np.repeat(gt[:1], len(gt), axis=0), gt).rmse_m * 100
+    assert m["ate_rmse_cm"] < 0.25, m
+    assert m["ate_rmse_cm"] < 0.5 * static, (m["ate_rmse_cm"], static)
+    assert m["psnr_db"] > 25.0, m
+    assert m["depth_l1_cm"] < 2.0, m
+    assert np.isfinite(full_run.est_c2w).all()
+
+
+def test_outputs_written(full_run):
+    out = full_run.out_dir
+    for name in ("metrics.json", "traj_est.txt", "traj_gt.txt", "trajectory.png", "checkpoint.pt", "map.ply", "config.yaml"):
+        assert (out / name).is_file(), name
+    assert list((out / "renders").glob("*.png"))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame"} <= set(metrics)
+    ts, est = read_tum(out / "traj_est.txt")
+    assert est.shape == (FRAMES, 4, 4)
+    np.testing.assert_allclose(est, full_run.est_c2w, atol=1e-5)
+
+
+def test_resume_gives_the_same_result(small_scene, full_run, tmp_path):
+    out = tmp_path / "resumed"
+    cfg = small_config(small_scene)
+    partial = run_slam(cfg, out, progress=False, stop_after=3)
+    assert partial.est_c2w.shape[0] == 3 and (out / "checkpoint.pt").is_file()
+    resumed = run_slam(cfg, out, progress=False, resume=True)
+    np.testing.assert_allclose(resumed.est_c2w, full_run.est_c2w, atol=1e-6)
+    assert len(resumed.gmap) == len(full_run.gmap)
+    torch.testing.assert_close(resumed.gmap.means, full_run.gmap.means)
+
+
+def test_resume_without_checkpoint_is_clear(small_scene, tmp_path):
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        run_slam(small_config(small_scene), tmp_path / "none", progress=False, resume=True)
+
+
+def test_empty_depth_frame_is_reported(small_scene, tmp_path):
+    import shutil
+
+    import cv2
+
+    scene = tmp_path / "holes"
+    shutil.copytree(small_scene, scene)
+    depth_file = scene / "results" / "depth000002.png"
+    d = cv2.imread(str(depth_file), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(depth_file), np.zeros_like(d))
+    with pytest.raises(ValueError, match="frame 2.*no valid depth"):
+        run_slam(small_config(scene), tmp_path / "out", progress=False)
+    # the work before the bad frame is kept
+    assert (tmp_path / "out" / "checkpoint.pt").is_file()
+
+
+def test_reconstruct_cli_reports_bad_config(capsys):
+    from scripts_reconstruct import main
+
+    assert main(["--cfg", "default", "--set", "tracking.iterz=3"]) == 2
+    assert "unknown key" in capsys.readouterr().err
