@@ -14,7 +14,7 @@ tracking:
   color_weight: 0.5
   silhouette_threshold: 0.9
   outlier_factor: 10.0
-  early_stop_patience: 10
+  early_stop_patience: 20
   early_stop_rel: 0.0001
 mapping:
   iters: 60

@@ -5,6 +5,8 @@ Gaussian is axis aligned with standard deviations (fx r / d, fy r / d).
 """
 import warp as wp
 
+POSE_GRAD_SLOTS = wp.constant(1024)
+
 @wp.kernel
 def project_gaussians(
     means: wp.array(dtype=wp.vec3),  # [N]
@@ -85,7 +87,7 @@ def project_gaussians_backward(
     grad_means: wp.array(dtype=wp.vec3),  # [N]
     grad_log_radii: wp.array(dtype=float),  # [N]
     grad_opacity_logits: wp.array(dtype=float),  # [N]
-    grad_w2c: wp.array(dtype=wp.mat44),  # [1]
+    grad_w2c_partial: wp.array(dtype=wp.mat44),  # [POSE_GRAD_SLOTS] partial sums, zeroed
 ):
     i = wp.tid()
     if tile_count[i] == 0:
@@ -115,4 +117,14 @@ def project_gaussians_backward(
             gpz * mu[0], gpz * mu[1], gpz * mu[2], gpz,
             0.0, 0.0, 0.0, 0.0,
         )
-        wp.atomic_add(grad_w2c, 0, g)
+        # Spread over slots: one address hit by a million atomics serialises them (measured:
+        # 23 ms of a 28 ms tracking iteration on an H100); ``sum_pose_slots`` adds them up.
+        wp.atomic_add(grad_w2c_partial, i % POSE_GRAD_SLOTS, g)
+
+
+@wp.kernel
+def sum_pose_slots(partial: wp.array(dtype=wp.mat44), out: wp.array(dtype=wp.mat44)):
+    acc = wp.mat44()
+    for k in range(POSE_GRAD_SLOTS):
+        acc = acc + partial[k]
+    out[0] = acc

@@ -19,6 +19,15 @@ import warp as wp
 
 
 
+@wp.func
+def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
+    """Pixel (x, y) of thread ``tid``: threads run tile by tile, row-major inside a tile."""
+    local = tid - tile * tile_size * tile_size
+    ty = tile // tiles_x
+    tx = tile - ty * tiles_x
+    return wp.vec2i(tx * tile_size + local % tile_size, ty * tile_size + local // tile_size)
+
+
 @functools.lru_cache(maxsize=None)
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``."""
@@ -50,16 +59,12 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
     ):
         tid = wp.tid()
         tile = tid // (TILE_SIZE * TILE_SIZE)
-        local = tid - tile * (TILE_SIZE * TILE_SIZE)
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        px = tx * TILE_SIZE + local % TILE_SIZE
-        py = ty * TILE_SIZE + local // TILE_SIZE
-        if px >= width or py >= height:
+        p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
+        if p[0] >= width or p[1] >= height:
             return
-        pix = py * width + px
-        fpx = float(px)
-        fpy = float(py)
+        pix = p[1] * width + p[0]
+        fpx = float(p[0])
+        fpy = float(p[1])
         T = float(1.0)
         acc = vecF()
         acc_d = float(0.0)
@@ -120,16 +125,12 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
     ):
         tid = wp.tid()
         tile = tid // (TILE_SIZE * TILE_SIZE)
-        local = tid - tile * (TILE_SIZE * TILE_SIZE)
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        px = tx * TILE_SIZE + local % TILE_SIZE
-        py = ty * TILE_SIZE + local // TILE_SIZE
-        if px >= width or py >= height:
+        p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
+        if p[0] >= width or p[1] >= height:
             return
-        pix = py * width + px
-        fpx = float(px)
-        fpy = float(py)
+        pix = p[1] * width + p[0]
+        fpx = float(p[0])
+        fpy = float(p[1])
         T_final = out_transmittance[pix]
         T = T_final
         gC = grad_values[pix]

@@ -105,7 +105,7 @@ class TrackingConfig:
     color_weight: float = 0.5
     silhouette_threshold: float = 0.9
     outlier_factor: float = 10.0
-    early_stop_patience: int = 10
+    early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
     use_gt_pose: bool = False
     constant_velocity: bool = True

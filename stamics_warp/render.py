@@ -17,7 +17,7 @@ import warp as wp
 from stamics_warp.camera import Intrinsics
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
 from stamics_warp.kernels.binning import emit_tile_keys, tile_ranges_from_keys
-from stamics_warp.kernels.projection import project_gaussians, project_gaussians_backward
+from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
 from stamics_warp.kernels.rasterize import make_rasterize_kernels
 
 
@@ -204,6 +204,7 @@ def raster_backward(
     }
     if n == 0 or st.num_intersections == 0:
         return out
+    pose_partial = _zeros(int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device)
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
         bwd, dim=num_tiles * st.tile * st.tile,
@@ -217,9 +218,11 @@ def raster_backward(
         project_gaussians_backward, dim=n,
         inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,
                 g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
-        outputs=[out["means"], out["log_radii"], out["opacity_logits"], out["w2c"]],
+        outputs=[out["means"], out["log_radii"], out["opacity_logits"], pose_partial],
         device=device, record_tape=False,
     )
+    if want_pose:
+        wp.launch(sum_pose_slots, dim=1, inputs=[pose_partial], outputs=[out["w2c"]], device=device, record_tape=False)
     return out
 
 

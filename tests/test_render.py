@@ -271,3 +271,21 @@ def test_cuda_matches_cpu():
     gpu = render(**{k: v.cuda() for k, v in s.items()}, w2c=torch.eye(4).cuda(), intrinsics=K)
     for name in FIELDS:
         assert torch.allclose(getattr(cpu, name), getattr(gpu, name).cpu(), atol=1e-5), name
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cuda_gradients_match_reference(seed):
+    params, loss = _params(seed), _loss_fn(seed, 2)
+    _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
+
+    ps = {k: v.detach().cuda().requires_grad_(True) for k, v in params.items()}
+    w2c = pose_matrix(ps["quat"], ps["trans"])
+    out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, GRAD_SETTINGS)
+    cpu_out = type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])
+    value = loss(cpu_out)
+    value.backward()
+    for name in PARAMS:
+        got = ps[name].grad.double().cpu()
+        scale = g_ref[name].abs().max().item() + 1e-12
+        assert (got - g_ref[name]).abs().max().item() <= 2e-4 * scale, name
