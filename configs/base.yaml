@@ -13,7 +13,7 @@ tracking:
   depth_weight: 1.0
   color_weight: 0.5
   silhouette_threshold: 0.9
-  outlier_factor: 10.0
+  outlier_factor: 0.0
   early_stop_patience: 20
   early_stop_rel: 0.0001
 mapping:

@@ -104,7 +104,7 @@ class TrackingConfig:
     depth_weight: float = 1.0
     color_weight: float = 0.5
     silhouette_threshold: float = 0.9
-    outlier_factor: float = 10.0
+    outlier_factor: float = 0.0
     early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
     use_gt_pose: bool = False

@@ -251,7 +251,7 @@ def run_slam(
         state.rng_state = gen.get_state()
         bar.update(1)
         bar.set_postfix(track_it=track_stats["iters"], track_loss=f"{track_stats['loss']:.3g}",
-                        gaussians=len(state.gmap), fps=f"{(i + 1 - start_frame) / (time.perf_counter() - t_start):.2f}")
+                        gaussians=f"{len(state.gmap):,}", fps=f"{(i + 1 - start_frame) / (time.perf_counter() - t_start):.2f}")
         done = state.next_frame
         if done % cfg.output.checkpoint_every == 0 or done == n_frames or (stop_after is not None and done >= stop_after):
             save_checkpoint(ckpt_path, state, cfg, ds)
