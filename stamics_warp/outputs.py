@@ -147,7 +147,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
     return metrics
 
 
-def write_outputs(out: Path, cfg, ds: RGBDDataset, state, n_frames: int, device, settings, progress: bool) -> dict:
+def write_outputs(out: Path, cfg, ds: RGBDDataset, state, device, progress: bool) -> dict:
     """Evaluate and export at the end of a run."""
     metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress)
     est_c2w = np.stack([np.linalg.inv(w.detach().cpu().double().numpy()) for w in state.w2c])

@@ -6,14 +6,13 @@
 """
 from __future__ import annotations
 
-import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from tqdm import tqdm
 
 from stamics_warp.config import SLAMConfig, config_to_dict
@@ -21,7 +20,7 @@ from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_datase
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
 from stamics_warp.mapping import densify, initial_map, map_frames, map_is_finite, prune
-from stamics_warp.render import RenderSettings, render, render_map
+from stamics_warp.render import RenderSettings, check_render_inputs
 from stamics_warp.tracking import constant_velocity, track_frame
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -175,7 +174,7 @@ def run_slam(
         gen.set_state(state.rng_state)
     else:
         state = None
-    (out / "config.yaml").write_text(__import__("yaml").safe_dump(config_to_dict(cfg), sort_keys=False))
+    (out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
     keyframes: list[Keyframe] = []
     if state is not None:
@@ -198,8 +197,6 @@ def run_slam(
             # and translation of world-to-camera couple (a small rotation moves the camera
             # centre by |t| x angle) and tracking drifts (measured: 1.6 cm on a 0.2 cm step).
             w2c = torch.eye(4, device=device)
-            from stamics_warp.render import check_render_inputs  # validate once, loudly
-
             gmap = initial_map(rgb, depth, w2c, K, cfg.init)
             check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
             scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
@@ -262,7 +259,7 @@ def run_slam(
 
     from stamics_warp.outputs import write_outputs
 
-    metrics = write_outputs(out, cfg, ds, state, n_frames, device, settings, progress)
+    metrics = write_outputs(out, cfg, ds, state, device, progress)
     return SLAMResult(out, state.gmap, _c2w(state.w2c), metrics)
 
 

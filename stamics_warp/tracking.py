@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.render import RenderSettings, render_map
@@ -59,8 +59,6 @@ def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConf
 
 def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(quaternion w, x, y, z [4], translation [3]) of a [4, 4] pose."""
-    from stamics_warp.camera import rotmat_to_quat
-
     q = torch.tensor(rotmat_to_quat(w2c[:3, :3].detach().cpu().double().numpy()), dtype=torch.float32)
     return q.to(w2c.device), w2c[:3, 3].detach().clone().float()
 

@@ -103,3 +103,17 @@ def test_reconstruct_cli_reports_bad_config(capsys):
 
     assert main(["--cfg", "default", "--set", "tracking.iterz=3"]) == 2
     assert "unknown key" in capsys.readouterr().err
+
+
+def test_evaluate_script_reproduces_metrics(full_run):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate", Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    before = json.loads((full_run.out_dir / "metrics.json").read_text())
+    assert mod.main([str(full_run.out_dir), "--device", "cpu", "--no-progress"]) == 0
+    after = json.loads((full_run.out_dir / "metrics.json").read_text())
+    for key in ("ate_rmse_cm", "psnr_db", "depth_l1_cm", "frames"):
+        assert after[key] == pytest.approx(before[key], rel=1e-6), key
+    assert mod.main([str(full_run.out_dir / "nope"), "--no-progress"]) == 2
