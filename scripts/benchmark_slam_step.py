@@ -28,7 +28,7 @@ def main() -> None:
 
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from stamics_warp.camera import pose_matrix
     from stamics_warp.config import load_config
     from stamics_warp.mapping import initial_map, mapping_loss

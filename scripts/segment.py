@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Run the semantic front end over a sequence.
 
-    python scripts/segment.py --cfg configs/semantics.yaml --data PATH --out DIR [--start 0 --end 60 ...]
+    python scripts/segment.py --cfg default --data PATH --out DIR [--start 0 --end 60 ...]
 
 Writes to DIR:
     instances/instance%06d.png      S_updated per frame (uint16 ids, 0 = none)
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stamics_warp.config import load_config  # noqa: E402
 from stamics_warp.data import LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
 from stamics_warp.semantics.frontend import SemanticFrontEnd  # noqa: E402
@@ -32,29 +32,15 @@ from stamics_warp.semantics.metrics import evaluate_sequence  # noqa: E402
 from stamics_warp.semantics.visualize import make_strip, save_strip  # noqa: E402
 
 
-def load_config(path: Path | None, overrides: list[str]) -> SemanticsConfig:
-    """SemanticsConfig from a YAML file (top level, or its ``semantics:`` section) plus key=value overrides."""
-    data: dict = {}
-    if path is not None:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
-        if "semantics" in data:
-            data = data["semantics"] or {}
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"--set expects key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        target = data
-        parts = key.split(".")
-        for p in parts[:-1]:
-            target = target.setdefault(p, {})
-        target[parts[-1]] = yaml.safe_load(value)
-    return SemanticsConfig.from_dict(data)
+def load_semantics_config(name: str | None, overrides: list[str]) -> SemanticsConfig:
+    """The ``semantics`` section of a project config (a path or a bare name in configs/), with
+    ``key=value`` overrides of that section."""
+    return load_config(name, [f"semantics.{item}" for item in overrides]).semantics
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cfg", type=Path, default=None, help="YAML with the semantics config")
+    ap.add_argument("--cfg", default=None, help="project config (path or bare name in configs/) whose semantics section is used")
     ap.add_argument("--data", type=Path, required=True, help="sequence folder")
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--kind", default=None, help="replica | tum | scannet | generated (default: detected)")
@@ -70,7 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     args = ap.parse_args(argv)
 
-    cfg = load_config(args.cfg, args.set)
+    cfg = load_semantics_config(args.cfg, args.set)
     ds = open_dataset(args.kind, args.data, LoadOptions(start=args.start, end=args.end, stride=args.stride))
     out = args.out
     (out / "instances").mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,7 @@ import warp as _wp
 
 # Kernel-compile and module-load messages would break up the progress bars; set
 # STAMICS_WARP_VERBOSE=1 to see them.
-_wp.config.quiet = not os.environ.get("STAMICS_WARP_VERBOSE")
+if not os.environ.get("STAMICS_WARP_VERBOSE"):
+    _wp.config.log_level = _wp.LOG_WARNING
 
 __version__ = "0.1.0"

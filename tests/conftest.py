@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import warp as wp
 
-wp.config.quiet = True  # keep kernel-compile chatter out of the test log
+wp.config.log_level = wp.LOG_WARNING  # keep kernel-compile chatter out of the test log
 
 
 def shared_data_root() -> Path:
