@@ -1,11 +1,7 @@
-# Replica on a CPU: half resolution and fewer iterations.
+# Replica on a CPU: quarter resolution (300x170), SplaTAM's iteration counts. This is the setting
+# of the CPU room0 figures in docs/benchmarks.md.
 extends: replica.yaml
 name: replica_cpu
+device: cpu
 data:
-  resize: [600, 340]
-tracking:
-  iters: 40
-mapping:
-  iters: 30
-init:
-  pixel_stride: 2
+  resize: [300, 170]
