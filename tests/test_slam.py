@@ -117,3 +117,11 @@ def test_evaluate_script_reproduces_metrics(full_run):
     for key in ("ate_rmse_cm", "psnr_db", "depth_l1_cm", "frames"):
         assert after[key] == pytest.approx(before[key], rel=1e-6), key
     assert mod.main([str(full_run.out_dir / "nope"), "--no-progress"]) == 2
+
+
+def test_reconstruct_cli_reports_missing_data(tmp_path, capsys):
+    from scripts_reconstruct import main
+
+    missing = tmp_path / "no_such_sequence"
+    assert main(["--cfg", "replica", "--data", str(missing), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert str(missing) in capsys.readouterr().err
