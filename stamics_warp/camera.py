@@ -108,6 +108,17 @@ def validate_pose(pose, name: str = "pose") -> None:
         raise ValueError(f"{name} contains non-finite values")
     R = P[:3, :3]
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} rotation block is not a rotation matrix (R R^T != I or det < 0)")
+        raise ValueError(f"{name} is not a rigid transform: its rotation block is not a rotation matrix (R R^T != I or det < 0)")
     if np.abs(P[3] - np.array([0, 0, 0, 1])).max() > 1e-6:
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {P[3].tolist()}")
+
+
+def invert_poses(poses: list[torch.Tensor]) -> np.ndarray:
+    """Inverses of a list of [4, 4] poses (e.g. world-to-camera -> camera-to-world), in float64.
+
+    Returns:
+        [T, 4, 4] float64 numpy array ([0, 4, 4] for an empty list).
+    """
+    if not poses:
+        return np.zeros((0, 4, 4))
+    return np.linalg.inv(np.stack([p.detach().cpu().double().numpy() for p in poses]))

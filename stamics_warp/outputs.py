@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from stamics_warp.camera import invert_poses
 from stamics_warp.data import RGBDDataset
 from stamics_warp.eval.image import depth_l1, ms_ssim, psnr, ssim
 from stamics_warp.eval.trajectory import ate, write_tum
@@ -113,7 +114,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                  stats: list[dict], progress: bool = True) -> dict:
     """Compute every metric of a run and write trajectories, pictures and metrics.json."""
     n = len(w2c)
-    est_c2w = np.stack([np.linalg.inv(w.detach().cpu().double().numpy()) for w in w2c])
+    est_c2w = invert_poses(w2c)
     timestamps = ds.timestamps()[:n]
     write_tum(out / "traj_est.txt", timestamps, est_c2w)
     gt_all = ds.gt_c2w()
@@ -150,7 +151,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
 def write_outputs(out: Path, cfg, ds: RGBDDataset, state, device, progress: bool) -> dict:
     """Evaluate and export at the end of a run."""
     metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress)
-    est_c2w = np.stack([np.linalg.inv(w.detach().cpu().double().numpy()) for w in state.w2c])
+    est_c2w = invert_poses(state.w2c)
     from stamics_warp.export import export_scene
 
     if cfg.output.export_usd:

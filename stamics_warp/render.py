@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from stamics_warp.camera import Intrinsics
+from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
 from stamics_warp.kernels.binning import emit_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
@@ -358,12 +358,7 @@ def check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c,
     if not bool(finite.all()):
         bad = [name for name, ok in zip(tensors, finite.tolist()) if not ok]
         raise ValueError(f"non-finite values (NaN or inf) in {', '.join(bad)}")
-    P = w2c.detach().double().cpu()
-    R = P[:3, :3]
-    if (R @ R.T - torch.eye(3, dtype=R.dtype)).abs().max() > 1e-3 or torch.det(R) < 0:
-        raise ValueError("w2c is not a rigid transform: its rotation block is not orthonormal with det +1")
-    if (P[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=P.dtype)).abs().max() > 1e-6:
-        raise ValueError(f"w2c last row must be [0, 0, 0, 1], got {P[3].tolist()}")
+    validate_pose(w2c, "w2c")
 
 
 def render(

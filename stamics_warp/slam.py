@@ -15,6 +15,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from stamics_warp.camera import invert_poses
 from stamics_warp.config import SLAMConfig, config_to_dict
 from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_dataset
 from stamics_warp.gaussians import GaussianMap
@@ -80,12 +81,11 @@ class SLAMState:
 
 
 def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDataset) -> None:
-    c2w = torch.stack([torch.linalg.inv(w.double().cpu()) for w in state.w2c]) if state.w2c else torch.zeros(0, 4, 4)
     payload = {
         "format": CHECKPOINT_FORMAT,
         "map": state.gmap.state_dict(),
         "w2c": [w.detach().cpu() for w in state.w2c],
-        "poses_c2w": c2w.numpy(),
+        "poses_c2w": invert_poses(state.w2c),
         "intrinsics": ds.intrinsics.as_dict(),
         "keyframe_ids": list(state.keyframe_ids),
         "frame_index": state.next_frame,
@@ -254,14 +254,10 @@ def run_slam(
             save_checkpoint(ckpt_path, state, cfg, ds)
         if stop_after is not None and done >= stop_after and done < n_frames:
             bar.close()
-            return SLAMResult(out, state.gmap, _c2w(state.w2c), {})
+            return SLAMResult(out, state.gmap, invert_poses(state.w2c), {})
     bar.close()
 
     from stamics_warp.outputs import write_outputs
 
     metrics = write_outputs(out, cfg, ds, state, device, progress)
-    return SLAMResult(out, state.gmap, _c2w(state.w2c), metrics)
-
-
-def _c2w(w2c: list[torch.Tensor]) -> np.ndarray:
-    return np.stack([np.linalg.inv(w.detach().cpu().double().numpy()) for w in w2c]) if w2c else np.zeros((0, 4, 4))
+    return SLAMResult(out, state.gmap, invert_poses(state.w2c), metrics)
