@@ -1,7 +1,7 @@
 """Configuration of the semantic front end (segmenter, encoder, consistency graph)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
 
@@ -194,13 +194,10 @@ class SemanticsConfig:
         return out
 
 
-def _from_dict(cls, data: dict[str, Any], where: str):
+def _from_dict(cls, data: dict[str, Any] | None, where: str):
+    """The project's one strict mapping-to-dataclass loader (unknown keys, types, enums)."""
     if data is None:
         return cls()
-    if not isinstance(data, dict):
-        raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys are {sorted(known)}")
-    return cls(**data)
+    from stamics_warp.config import build_dataclass  # lazy: stamics_warp.config imports this module
+
+    return build_dataclass(cls, data, where)
