@@ -1,4 +1,11 @@
-"""Tile binning: one (tile id, depth) key per Gaussian-tile overlap, sorted once."""
+"""Tile binning: one (tile id, depth) key per Gaussian-tile overlap, sorted once.
+
+The number of overlaps M is known only on the device (the last entry of the inclusive scan of
+the per-Gaussian tile counts). The sort buffers hold a host-chosen ``capacity``: the exact M when
+the caller read it back, or a budget (render.IntersectionBudget) that saves that host sync.
+Slots past M are padded with a key that sorts last; overlaps past the capacity are dropped and
+the render is then incomplete, which the budget detects and its caller redoes.
+"""
 import warp as wp
 
 # Depth enters the sort key quantised to 2^-20 m (about 1 micrometre) over [0, 4096) m.
@@ -6,15 +13,22 @@ DEPTH_KEY_SCALE = wp.constant(1048576.0)
 DEPTH_KEY_MAX = wp.constant(4294967295.0)
 
 
+@wp.func
+def num_overlaps(inclusive: wp.array(dtype=wp.int32), n: int):
+    """M, the total number of Gaussian-tile overlaps (last entry of the inclusive scan)."""
+    return inclusive[n - 1]
+
+
 @wp.kernel
 def emit_tile_keys(
     depth: wp.array(dtype=float),  # [N]
     tile_rect: wp.array(dtype=wp.vec4i),  # [N]
     tile_count: wp.array(dtype=wp.int32),  # [N]
-    offsets: wp.array(dtype=wp.int32),  # [N] exclusive scan of tile_count
+    inclusive: wp.array(dtype=wp.int32),  # [N] inclusive scan of tile_count
     tiles_x: int,
-    keys: wp.array(dtype=wp.int64),  # [2 M] (radix sort scratch doubles it)
-    values: wp.array(dtype=wp.int32),  # [2 M]
+    capacity: int,
+    keys: wp.array(dtype=wp.int64),  # [2 capacity] (radix sort scratch doubles it)
+    values: wp.array(dtype=wp.int32),  # [2 capacity]
 ):
     i = wp.tid()
     n = tile_count[i]
@@ -22,24 +36,46 @@ def emit_tile_keys(
         return
     rect = tile_rect[i]
     dq = wp.int64(wp.clamp(depth[i] * DEPTH_KEY_SCALE, 0.0, DEPTH_KEY_MAX))
-    k = offsets[i]
+    k = inclusive[i] - n
     for ty in range(rect[1], rect[3]):
         for tx in range(rect[0], rect[2]):
-            tile = wp.int64(ty * tiles_x + tx)
-            keys[k] = (tile << wp.int64(32)) | dq
-            values[k] = i
+            if k < capacity:
+                tile = wp.int64(ty * tiles_x + tx)
+                keys[k] = (tile << wp.int64(32)) | dq
+                values[k] = i
             k += 1
 
 
 @wp.kernel
+def pad_tile_keys(
+    inclusive: wp.array(dtype=wp.int32),  # [N]
+    n: int,
+    pad_key: wp.int64,  # sorts after every real key
+    keys: wp.array(dtype=wp.int64),  # [2 capacity]
+    peak: wp.array(dtype=wp.int32),  # [1] largest M seen by the budget
+):
+    k = wp.tid()
+    total = num_overlaps(inclusive, n)
+    if k == 0:
+        wp.atomic_max(peak, 0, total)
+    if k >= total:
+        keys[k] = pad_key
+
+
+@wp.kernel
 def tile_ranges_from_keys(
-    keys: wp.array(dtype=wp.int64),  # [>= M] sorted
-    num_keys: int,
+    keys: wp.array(dtype=wp.int64),  # [>= capacity] sorted
+    inclusive: wp.array(dtype=wp.int32),  # [N]
+    n: int,
+    capacity: int,
     tile_start: wp.array(dtype=wp.int32),  # [tiles] first sorted key of the tile, zeroed
     tile_end: wp.array(dtype=wp.int32),  # [tiles] one past the last, zeroed
 ):
     # Separate start/end arrays: two threads may write the same tile's start and end at once.
     k = wp.tid()
+    num_keys = wp.min(num_overlaps(inclusive, n), capacity)
+    if k >= num_keys:
+        return
     tile = int(keys[k] >> wp.int64(32))
     if k == 0:
         tile_start[tile] = k

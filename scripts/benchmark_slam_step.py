@@ -4,13 +4,16 @@
     python scripts/benchmark_slam_step.py --data ../shared/data/replica/room0 --cfg replica
 
 Prints milliseconds per phase (render forward, loss, backward, optimiser step), synchronised
-on the GPU, averaged over --iters iterations after a warm-up, and the time per iteration of an
-unsynchronised loop (what the SLAM loop pays). --profile adds the GPU kernels that take the
-time (torch.profiler, Warp's kernels included).
+on the GPU, averaged over --iters iterations after a warm-up; the time per iteration of an
+unsynchronised loop, with renders sized exactly (a host sync each) and by an IntersectionBudget
+(no sync, as in the SLAM loop); and the time per iteration of the tracker and mapper themselves
+(tracking.track_frame from a perturbed pose, mapping.map_frames on the frame). --profile adds
+the GPU kernels that take the time (torch.profiler, Warp's kernels included).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -32,7 +35,10 @@ def main() -> None:
     from stamics_warp.camera import pose_matrix
     from stamics_warp.config import load_config
     from stamics_warp.mapping import initial_map, mapping_loss
-    from stamics_warp.render import RenderSettings, render
+    from stamics_warp.keyframes import Keyframe
+    from stamics_warp.mapping import map_frames
+    from stamics_warp.render import IntersectionBudget, RenderSettings, render
+    from stamics_warp.tracking import track_frame
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
     from stamics_warp.tracking import quat_trans_from_w2c, tracking_loss, tracking_mask
 
@@ -64,12 +70,17 @@ def main() -> None:
             if i >= 3:
                 for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                     times[k] += v / args.iters
-        sync(); t0 = time.perf_counter()
-        for _ in range(args.iters):
-            loss = loss_fn(render_fn())
-            opt.zero_grad(); loss.backward(); opt.step()
-        sync()
-        times["loop"] = (time.perf_counter() - t0) / args.iters
+        for key, budget in (("loop", None), ("loop_budget", IntersectionBudget())):
+            if budget is not None:
+                budget.begin()
+            sync(); t0 = time.perf_counter()
+            for _ in range(args.iters):
+                loss = loss_fn(render_fn(budget))
+                opt.zero_grad(); loss.backward(); opt.step()
+            sync()
+            times[key] = (time.perf_counter() - t0) / args.iters
+            if budget is not None and not budget.end():
+                raise RuntimeError("intersection budget overflowed in the benchmark loop")
         return times
 
     def profile(label, render_fn, loss_fn, opt) -> None:
@@ -91,8 +102,8 @@ def main() -> None:
     t.requires_grad_(True)
     mask: list = []
 
-    def track_render():
-        return render(*frozen.values(), pose_matrix(q / q.norm(), t), K, settings)
+    def track_render(budget=None):
+        return render(*frozen.values(), pose_matrix(q / q.norm(), t), K, settings, budget)
 
     def track_loss(out):
         if not mask:
@@ -105,8 +116,8 @@ def main() -> None:
     params = {n: v.clone().requires_grad_(True) for n, v in frozen.items()}
     eye = torch.eye(4, device=device)
 
-    def map_render():
-        return render(*params.values(), eye, K, settings)
+    def map_render(budget=None):
+        return render(*params.values(), eye, K, settings, budget)
 
     def map_loss(out):
         return mapping_loss(out, rgb, depth, cfg.mapping)
@@ -117,12 +128,29 @@ def main() -> None:
         profile("tracking", track_render, track_loss, track_opt)
         profile("mapping", map_render, map_loss, map_opt)
     name = torch.cuda.get_device_name() if device.type == "cuda" else "CPU"
+    # the tracker and the mapper as the SLAM loop calls them
+    tracker_cfg = dataclasses.replace(cfg.tracking, early_stop_patience=0)  # a fixed count, to time it
+    init = pose_matrix(torch.tensor([1.0, 0.002, -0.001, 0.001], device=device), torch.tensor([0.01, -0.005, 0.005], device=device))
+    track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings)  # warm-up
+    sync(); t0 = time.perf_counter()
+    res = track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings)
+    sync()
+    rows[0][1]["module"] = (time.perf_counter() - t0) / res.iterations
+    frame = [Keyframe(0, eye, rgb, depth)]
+    copy = gmap.select(torch.ones(len(gmap), dtype=torch.bool, device=device))
+    map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), iters=3)  # warm-up
+    sync(); t0 = time.perf_counter()
+    map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0))
+    sync()
+    rows[1][1]["module"] = (time.perf_counter() - t0) / cfg.mapping.iters
     print(f"\n{name}, {ds.name} {K.width}x{K.height}, {len(gmap):,} Gaussians\n")
-    print("| iteration | render fwd ms | loss ms | backward ms | optimiser ms | sum of phases ms | unsynchronised loop ms |")
-    print("|---|---|---|---|---|---|---|")
+    print("| iteration | render fwd ms | loss ms | backward ms | optimiser ms | sum of phases ms | loop ms, exact sizes "
+          "| loop ms, budget | track_frame / map_frames ms |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for label, t in rows:
         phases = [t[k] for k in ("render", "loss", "backward", "step")]
-        print(f"| {label} | " + " | ".join(f"{1e3 * v:.2f}" for v in phases) + f" | {1e3 * sum(phases):.2f} | {1e3 * t['loop']:.2f} |")
+        print(f"| {label} | " + " | ".join(f"{1e3 * v:.2f}" for v in phases) + f" | {1e3 * sum(phases):.2f} | "
+              f"{1e3 * t['loop']:.2f} | {1e3 * t['loop_budget']:.2f} | {1e3 * t['module']:.2f} |")
 
 
 if __name__ == "__main__":

@@ -92,6 +92,9 @@ class TrackingConfig:
         early_stop_patience: stop when the loss has not improved for this many iterations
             (0 disables early stopping).
         early_stop_rel: an improvement below this fraction of the loss does not count.
+        check_every: iterations between reads of the losses on the host, where early stopping is
+            decided; results do not depend on it (the iterations run past the stopping point are
+            discarded), speed does: each read waits for the GPU.
         use_gt_pose: skip tracking and use ground truth (mapping-only runs).
         constant_velocity: initialise from the last two poses.
         max_step_m: a tracked camera moving further than this in one frame counts as diverged.
@@ -106,9 +109,16 @@ class TrackingConfig:
     outlier_factor: float = 0.0
     early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
+    check_every: int = 5
     use_gt_pose: bool = False
     constant_velocity: bool = True
     max_step_m: float = 0.5
+
+    def __post_init__(self):
+        if self.iters < 1:
+            raise ValueError(f"iters must be >= 1, got {self.iters}")
+        if self.check_every < 1:
+            raise ValueError(f"check_every must be >= 1, got {self.check_every}")
 
 
 @dataclass

@@ -15,7 +15,7 @@ from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.eval.image import ssim
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.keyframes import Keyframe, backproject
-from stamics_warp.render import RenderSettings, render, render_map
+from stamics_warp.render import IntersectionBudget, RenderSettings, render, render_map
 
 
 def gaussians_from_pixels(
@@ -113,6 +113,22 @@ def map_frames(
     """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
     ``iters`` iterations (default ``cfg.iters``)."""
     iters = cfg.iters if iters is None else iters
+    budget = IntersectionBudget(headroom=1.5)  # keyframes seen from elsewhere meet more tiles
+    rng_state = generator.get_state()
+    for _ in range(3):
+        budget.begin()
+        params, loss = _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget)
+        if budget.end():
+            break
+        generator.set_state(rng_state)  # redo the same draws with room for every intersection
+    else:
+        params, loss = _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, None)
+    for name in PARAM_NAMES:
+        setattr(gmap, name, params[name].detach())
+    return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
+
+
+def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, generator, iters: int, budget):
     params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
     lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
            "colors": cfg.lr_colors, "features": cfg.lr_features}
@@ -122,14 +138,12 @@ def map_frames(
     for _ in range(iters):
         kf = frames[int(torch.randint(0, len(frames), (1,), generator=generator))]
         out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
-                     params["features"], kf.w2c, intrinsics, settings)
+                     params["features"], kf.w2c, intrinsics, settings, budget)
         loss = mapping_loss(out, kf.rgb, kf.depth, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    for name in PARAM_NAMES:
-        setattr(gmap, name, params[name].detach())
-    return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
+    return params, loss
 
 
 def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[GaussianMap, int]:

@@ -16,7 +16,7 @@ import warp as wp
 
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
-from stamics_warp.kernels.binning import emit_tile_keys, tile_ranges_from_keys
+from stamics_warp.kernels.binning import emit_tile_keys, pad_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
 from stamics_warp.kernels.rasterize import make_rasterize_kernels
 
@@ -116,7 +116,60 @@ class RasterState:
         self.tile = settings.tile_for(device)
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
-        self.num_intersections = 0
+        self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
+
+
+class IntersectionBudget:
+    """Room for the Gaussian-tile intersections of a series of renders, chosen on the host so
+    that a render needs no host sync.
+
+    A render sizes its sort buffers by its number of intersections, which only the GPU knows;
+    reading it back stalls the launch queue once per render, inside loops whose every iteration
+    renders. Renders given a budget instead sort ``capacity`` slots (the unused ones padded to
+    sort last) and record their true count on the device. The first render after ``begin()``
+    counts exactly and raises ``capacity`` to ``headroom`` times its count; ``end()`` (one sync)
+    says whether every render since ``begin()`` fitted. One that did not dropped intersections,
+    so the caller redoes the series: ``end()`` has grown the capacity for it.
+
+        >>> budget = IntersectionBudget()
+        >>> while True:
+        ...     budget.begin()
+        ...     ...  # renders with budget=budget
+        ...     if budget.end():
+        ...         break
+
+    Args:
+        headroom: capacity over the calibrating render's count (>= 1).
+    """
+
+    def __init__(self, headroom: float = 1.25):
+        if not headroom >= 1.0:
+            raise ValueError(f"IntersectionBudget headroom must be >= 1, got {headroom}")
+        self.headroom = headroom
+        self.capacity = 0
+        self._peak: wp.array | None = None  # [1] int32, largest count since begin()
+        self._calibrating = True
+
+    def begin(self) -> None:
+        self._calibrating = True
+        if self._peak is not None:
+            self._peak.zero_()
+
+    def end(self) -> bool:
+        """True when every render since ``begin()`` fitted; else grow ``capacity`` (one sync)."""
+        if self._peak is None:
+            return True
+        peak = int(self._peak.numpy()[0])
+        if peak <= self.capacity:
+            return True
+        self.capacity = math.ceil(self.headroom * peak)
+        return False
+
+    def _calibrate(self, count: int, device: str) -> None:
+        self.capacity = max(self.capacity, math.ceil(self.headroom * count))
+        if self._peak is None or str(self._peak.device) != device:
+            self._peak = wp.zeros(1, dtype=wp.int32, device=device)
+        self._calibrating = False
 
 
 def _zeros(shape, dtype, device):
@@ -132,8 +185,12 @@ def raster_forward(
     intrinsics: Intrinsics,
     settings: RenderSettings,
     outputs_require_grad: bool = False,
+    budget: IntersectionBudget | None = None,
 ) -> RasterState:
-    """Project, bin, sort and composite. Returns the state holding outputs and intermediates."""
+    """Project, bin, sort and composite. Returns the state holding outputs and intermediates.
+
+    Without ``budget`` the sort buffers are sized by the exact intersection count (one host
+    sync); with one, by its capacity (see ``IntersectionBudget``)."""
     device = str(means.device)
     st = RasterState(intrinsics, settings, values.dtype._length_, device)
     vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile)
@@ -146,6 +203,10 @@ def raster_forward(
     st.opacity = _zeros(n, float, device)
     st.tile_rect = _zeros(n, wp.vec4i, device)
     st.tile_count = _zeros(n, wp.int32, device)
+    num_tiles = st.tiles_x * st.tiles_y
+    st.tile_start = _zeros(num_tiles, wp.int32, device)
+    st.tile_end = _zeros(num_tiles, wp.int32, device)
+    capacity = 0
     if n > 0:
         wp.launch(
             project_gaussians, dim=n,
@@ -156,24 +217,26 @@ def raster_forward(
         )
         inclusive = _zeros(n, wp.int32, device)
         wp.utils.array_scan(st.tile_count, inclusive, inclusive=True)
-        total = int(inclusive[n - 1 : n].numpy()[0])  # the one host sync: buffer sizes depend on it
-        offsets = _zeros(n, wp.int32, device)
-        wp.utils.array_scan(st.tile_count, offsets, inclusive=False)
-    else:
-        total = 0
-    num_tiles = st.tiles_x * st.tiles_y
-    st.tile_start = _zeros(num_tiles, wp.int32, device)
-    st.tile_end = _zeros(num_tiles, wp.int32, device)
-    st.sorted_ids = _zeros(max(2 * total, 1), wp.int32, device)
-    st.num_intersections = total
-    if total > 0:
-        keys = _zeros(2 * total, wp.int64, device)
-        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, offsets, st.tiles_x],
+        if budget is None or budget._calibrating:
+            capacity = int(inclusive[n - 1 : n].numpy()[0])  # the host sync a budget saves
+            if budget is not None:
+                budget._calibrate(capacity, device)
+        else:
+            capacity = budget.capacity
+    st.capacity = capacity
+    st.sorted_ids = _zeros(max(2 * capacity, 1), wp.int32, device)
+    if capacity > 0:
+        keys = _zeros(2 * capacity, wp.int64, device)
+        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, inclusive, st.tiles_x, capacity],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
         tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
-        wp.utils.radix_sort_pairs(keys, st.sorted_ids, total, 0, 32 + tile_bits)
-        wp.launch(tile_ranges_from_keys, dim=total, inputs=[keys, total], outputs=[st.tile_start, st.tile_end],
-                  device=device, record_tape=False)
+        if budget is not None:
+            pad_key = (((1 << tile_bits) - 1) << 32) | 0xFFFFFFFF  # tile ids stop below 2^tile_bits - 1
+            wp.launch(pad_tile_keys, dim=capacity, inputs=[inclusive, n, pad_key], outputs=[keys, budget._peak],
+                      device=device, record_tape=False)
+        wp.utils.radix_sort_pairs(keys, st.sorted_ids, capacity, 0, 32 + tile_bits)
+        wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity],
+                  outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
     p = K.width * K.height
     st.out_values = wp.zeros(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
     st.out_depth = wp.zeros(p, dtype=float, device=device, requires_grad=outputs_require_grad)
@@ -218,7 +281,7 @@ def raster_backward(
         "opacity_logits": _zeros(n, float, device),
         "w2c": _zeros(1, wp.mat44, device),
     }
-    if n == 0 or st.num_intersections == 0:
+    if n == 0 or st.capacity == 0:
         return out
     pose_partial = _zeros(int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device)
     num_tiles = st.tiles_x * st.tiles_y
@@ -254,19 +317,21 @@ def rasterize_warp(
     intrinsics: Intrinsics,
     settings: RenderSettings = RenderSettings(),
     tape: wp.Tape | None = None,
+    budget: IntersectionBudget | None = None,
 ) -> dict[str, wp.array]:
     """Render from Warp arrays; with ``tape``, register the explicit backward on it.
 
     Args:
         means: [N] wp.vec3; log_radii, opacity_logits: [N] float; values: [N] vector of 3 + C
         (colour then features); w2c: [1] wp.mat44. Inputs with ``requires_grad`` receive
-        gradients in ``.grad`` when ``tape.backward()`` runs.
+        gradients in ``.grad`` when ``tape.backward()`` runs. budget: sizes the sort buffers
+        without a host sync (``IntersectionBudget``).
     Returns:
         dict of [H * W] arrays: "values" (vector 3 + C), "depth", "alpha", "depth_sq".
         "values", "depth" and "alpha" carry gradients when a tape is given.
     """
     st = raster_forward(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
-                        outputs_require_grad=tape is not None)
+                        outputs_require_grad=tape is not None, budget=budget)
     p = intrinsics.width * intrinsics.height
     alpha = wp.empty(p, dtype=float, device=st.device, requires_grad=tape is not None)
     wp.launch(one_minus, dim=p, inputs=[st.out_transmittance], outputs=[alpha], device=st.device, record_tape=False)
@@ -294,7 +359,7 @@ class RasterizeFunction(torch.autograd.Function):
     """torch.autograd wrapper of ``raster_forward`` / ``raster_backward``."""
 
     @staticmethod
-    def forward(ctx, means, log_radii, opacity_logits, values, w2c, intrinsics, settings):
+    def forward(ctx, means, log_radii, opacity_logits, values, w2c, intrinsics, settings, budget):
         n, f = values.shape
         device = warp_device(means.device)
         vecF, _, _ = make_rasterize_kernels(f)
@@ -305,7 +370,7 @@ class RasterizeFunction(torch.autograd.Function):
                 wp.from_torch(opacity_logits.detach().contiguous()),
                 wp.from_torch(values.detach().contiguous(), dtype=vecF),
                 wp.from_torch(w2c.detach().reshape(1, 4, 4).contiguous(), dtype=wp.mat44),
-                intrinsics, settings,
+                intrinsics, settings, budget=budget,
             )
         H, W = intrinsics.height, intrinsics.width
         img = wp.to_torch(st.out_values).reshape(H, W, f)
@@ -344,6 +409,7 @@ class RasterizeFunction(torch.autograd.Function):
             wp.to_torch(grads["opacity_logits"]),
             wp.to_torch(grads["values"]).reshape(n, f),
             wp.to_torch(grads["w2c"]).reshape(4, 4) if ctx.needs_input_grad[4] else None,
+            None,
             None,
             None,
         )
@@ -388,6 +454,7 @@ def render(
     w2c: torch.Tensor,
     intrinsics: Intrinsics,
     settings: RenderSettings = RenderSettings(),
+    budget: IntersectionBudget | None = None,
 ) -> RenderOutput:
     """Render N isotropic Gaussians into a pinhole camera.
 
@@ -400,6 +467,8 @@ def render(
         w2c: [4, 4] world-to-camera (OpenCV axes); differentiable.
         intrinsics: the camera.
         settings: compositing constants.
+        budget: sizes the sort buffers without a host sync (``IntersectionBudget``; the
+            optimisation loops pass one), instead of reading the intersection count back.
     Returns:
         RenderOutput with [H, W, ...] tensors on the inputs' device.
     """
@@ -408,10 +477,13 @@ def render(
     if settings.check_inputs:
         check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c, intrinsics)
     values = torch.cat([colors, features], dim=1) if features.shape[1] else colors
-    img, depth, alpha, depth_sq = RasterizeFunction.apply(means, log_radii, opacity_logits, values, w2c, intrinsics, settings)
+    img, depth, alpha, depth_sq = RasterizeFunction.apply(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
+                                                         budget)
     return RenderOutput(color=img[..., :3], depth=depth, silhouette=alpha, features=img[..., 3:], depth_sq=depth_sq)
 
 
-def render_map(gmap, w2c: torch.Tensor, intrinsics: Intrinsics, settings: RenderSettings = RenderSettings()) -> RenderOutput:
+def render_map(gmap, w2c: torch.Tensor, intrinsics: Intrinsics, settings: RenderSettings = RenderSettings(),
+               budget: IntersectionBudget | None = None) -> RenderOutput:
     """``render`` for a ``GaussianMap``."""
-    return render(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, intrinsics, settings)
+    return render(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, intrinsics, settings,
+                  budget)

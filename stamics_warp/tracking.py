@@ -8,6 +8,7 @@ pose over the iterations is kept, and iterations stop once the loss stops improv
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -15,7 +16,7 @@ import torch
 from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.gaussians import GaussianMap
-from stamics_warp.render import RenderSettings, render_map
+from stamics_warp.render import IntersectionBudget, RenderSettings, render_map
 
 
 @dataclass
@@ -70,6 +71,27 @@ def constant_velocity(prev: torch.Tensor, prev2: torch.Tensor) -> torch.Tensor:
     return delta @ prev
 
 
+def early_stop(losses: list[float], cfg: TrackingConfig) -> tuple[int, int] | None:
+    """Where iterations stop, given the losses of iterations 1, 2, ... so far.
+
+    The rule: stop at a non-finite loss, or once the loss has not improved by ``early_stop_rel``
+    for ``early_stop_patience`` iterations, or after ``iters``.
+    Returns:
+        (iterations run, 1-based iteration of the lowest loss) once stopped, else None. The
+        lowest loss is 0 when the first loss is already non-finite.
+    """
+    best, best_it, since_best = float("inf"), 0, 0
+    for it, value in enumerate(losses, start=1):
+        if not math.isfinite(value):
+            return it, best_it  # the best pose so far stands; slam.py checks it
+        since_best = 0 if value < best * (1.0 - cfg.early_stop_rel) else since_best + 1
+        if value < best:
+            best, best_it = value, it
+        if (cfg.early_stop_patience and since_best >= cfg.early_stop_patience) or it == cfg.iters:
+            return it, best_it
+    return None
+
+
 def track_frame(
     gmap: GaussianMap,
     rgb: torch.Tensor,
@@ -88,40 +110,51 @@ def track_frame(
     Returns:
         TrackingResult with the best pose.
     """
+    frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
+                         instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
+    budget = IntersectionBudget()
+    for _ in range(3):
+        budget.begin()
+        result = _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget)
+        if budget.end():
+            return result
+    # The pose moved further than the headroom allows three times over: exact sizing always fits.
+    return _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, None)
+
+
+def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget) -> TrackingResult:
+    # The losses and poses stay on the device and are read every ``check_every`` iterations:
+    # a read per iteration waited for the GPU each time. Iterations past the stopping point
+    # are discarded, so the result is that of checking every iteration.
     q0, t0 = quat_trans_from_w2c(init_w2c)
     q = q0.clone().requires_grad_(True)
     t = t0.clone().requires_grad_(True)
     opt = torch.optim.Adam([{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}], eps=1e-15)
-    frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
-                         instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
-    best_loss, best_w2c = float("inf"), init_w2c.detach().clone()
-    initial_loss = float("nan")
-    since_best = 0
-    it = 0
+    losses = torch.empty(cfg.iters, device=depth.device)  # [iters]
+    poses = torch.empty(cfg.iters, 4, 4, device=depth.device)  # [iters, 4, 4]
     mask = None
+    stop = None
     for it in range(1, cfg.iters + 1):
         w2c = pose_matrix(q / q.norm(), t)
-        out = render_map(frozen, w2c, intrinsics, settings)
+        out = render_map(frozen, w2c, intrinsics, settings, budget)
         if mask is None:
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
             mask = tracking_mask(out, depth, cfg)
         loss = tracking_loss(out, rgb, depth, cfg, mask)
-        value = float(loss.detach())
-        if not torch.isfinite(loss.detach()):
-            break  # the best pose so far stands; slam.py checks it
-        if it == 1:
-            initial_loss = value
-        if value < best_loss * (1.0 - cfg.early_stop_rel):
-            since_best = 0
-        else:
-            since_best += 1
-        if value < best_loss:
-            best_loss, best_w2c = value, w2c.detach().clone()
-        if cfg.early_stop_patience and since_best >= cfg.early_stop_patience:
-            break
+        losses[it - 1] = loss.detach()
+        poses[it - 1] = w2c.detach()
+        if it % cfg.check_every == 0 or it == cfg.iters:
+            stop = early_stop(losses[:it].tolist(), cfg)
+            if stop is not None:
+                break
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    return TrackingResult(w2c=best_w2c, loss=best_loss, initial_loss=initial_loss, iterations=it)
+    iterations, best_it = stop
+    history = losses[:iterations].tolist()
+    if best_it == 0:
+        return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations)
+    return TrackingResult(w2c=poses[best_it - 1].clone(), loss=history[best_it - 1], initial_loss=history[0],
+                          iterations=iterations)

@@ -10,7 +10,7 @@ import warp as wp
 
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.kernels.rasterize import make_rasterize_kernels
-from stamics_warp.render import RenderSettings, rasterize_warp, render
+from stamics_warp.render import IntersectionBudget, RenderSettings, rasterize_warp, render
 from stamics_warp.render_reference import render_reference
 
 K = Intrinsics(fx=40.0, fy=42.0, cx=23.5, cy=17.5, width=48, height=36)  # 3x3 tiles, partial edges
@@ -315,3 +315,58 @@ def test_cuda_gradients_match_reference(seed):
         got = ps[name].grad.double().cpu()
         scale = g_ref[name].abs().max().item() + 1e-12
         assert (got - g_ref[name]).abs().max().item() <= 2e-4 * scale, name
+
+
+# ------------------------------------------------------------------------------------ budgets
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device"))]
+
+
+def _render_with_grads(scene: dict, w2c: torch.Tensor, budget=None):
+    ps = {k: v.detach().clone().requires_grad_(True) for k, v in scene.items()}
+    out = render(**ps, w2c=w2c, intrinsics=K, settings=RenderSettings(), budget=budget)
+    (out.color.sum() + out.depth.sum() + 0.5 * out.silhouette.sum() + out.features.sum()).backward()
+    return out, {k: v.grad for k, v in ps.items()}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_budget_render_equals_exact_render(device):
+    """Renders sized by a budget (no host sync, padded sort) equal exactly sized ones, outputs
+    and gradients, bit for bit."""
+    scene = {k: v.to(device) for k, v in random_scene(11).items()}
+    w2c = torch.eye(4, device=device)
+    exact, g_exact = _render_with_grads(scene, w2c)
+    budget = IntersectionBudget(headroom=3.0)  # most of the sort is padding
+    budget.begin()
+    for _ in range(2):  # the first render calibrates, the second uses the capacity
+        out, g = _render_with_grads(scene, w2c, budget)
+        for name in FIELDS:
+            assert torch.equal(getattr(out, name), getattr(exact, name)), name
+        for name in g:
+            assert torch.equal(g[name], g_exact[name]), name
+    assert budget.end()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_budget_overflow_is_detected_and_grown(device):
+    scene = {k: v.to(device) for k, v in random_scene(12, n=200).items()}
+    few = {k: v[:10] for k, v in scene.items()}
+    w2c = torch.eye(4, device=device)
+    exact = render(**scene, w2c=w2c, intrinsics=K)
+    budget = IntersectionBudget()
+    budget.begin()
+    render(**few, w2c=w2c, intrinsics=K, budget=budget)  # calibrates on 10 Gaussians
+    small = budget.capacity
+    short = render(**scene, w2c=w2c, intrinsics=K, budget=budget)  # 200 do not fit
+    assert not torch.equal(short.silhouette, exact.silhouette)  # it dropped intersections...
+    assert not budget.end()  # ...and the budget says so
+    assert budget.capacity > small
+    budget.begin()
+    redone = render(**scene, w2c=w2c, intrinsics=K, budget=budget)
+    assert budget.end()
+    assert torch.equal(redone.silhouette, exact.silhouette) and torch.equal(redone.color, exact.color)
+
+
+def test_budget_rejects_headroom_below_one():
+    with pytest.raises(ValueError, match="headroom"):
+        IntersectionBudget(headroom=0.5)

@@ -1,0 +1,110 @@
+"""Tracking and mapping loops: the early-stopping rule, and that reading the losses every few
+iterations and sizing renders with an IntersectionBudget change nothing in the results."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from stamics_warp import mapping
+from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.config import ConfigError, MappingConfig, TrackingConfig, load_config
+from stamics_warp.gaussians import GaussianMap
+from stamics_warp.keyframes import Keyframe
+from stamics_warp.mapping import _optimise_map, map_frames
+from stamics_warp.render import RenderSettings, render_map
+from stamics_warp.tracking import early_stop, track_frame
+
+K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+SETTINGS = RenderSettings(check_inputs=False)
+
+
+def wall_map(seed: int = 0) -> GaussianMap:
+    """A textured, bumpy wall 2 m in front of the identity camera."""
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.linspace(-0.9, 0.9, 40), torch.linspace(-1.2, 1.2, 52), indexing="ij")
+    z = 2.0 + 0.2 * torch.sin(3 * xs) * torch.cos(2 * ys)
+    pts = torch.stack([xs, ys, z], -1).reshape(-1, 3)
+    colors = torch.rand(pts.shape[0], 3, generator=g)
+    return GaussianMap.from_points(pts, colors, torch.full((pts.shape[0],), 0.04), opacity=0.9)
+
+
+def observe(gmap: GaussianMap, w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    out = render_map(gmap, w2c, K)
+    return out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach()
+
+
+def small_motion(dx: float, angle: float) -> torch.Tensor:
+    half = angle / 2
+    return pose_matrix(torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0]), torch.tensor([dx, 0.01, 0.0]))
+
+
+# ------------------------------------------------------------------------------ early stopping
+def test_early_stop_rule():
+    cfg = TrackingConfig(iters=10, early_stop_patience=3, early_stop_rel=0.0)
+    assert early_stop([5.0, 4.0, 3.0], cfg) is None  # still improving
+    assert early_stop([5.0, 4.0, 4.0, 4.0, 4.0], cfg) == (5, 2)  # three without improvement
+    assert early_stop([5.0, 4.0, float("nan")], cfg) == (3, 2)  # non-finite: stop, best stands
+    assert early_stop([float("inf")], cfg) == (1, 0)  # nothing finite: no best iteration
+    assert early_stop([float(10 - i) for i in range(10)], cfg) == (10, 10)  # ran out of iterations
+    rel = TrackingConfig(iters=10, early_stop_patience=2, early_stop_rel=0.1)
+    assert early_stop([1.0, 0.95, 0.93], rel) == (3, 3)  # small gains do not reset patience
+    assert early_stop([1.0, 0.95, 0.93], TrackingConfig(iters=10, early_stop_patience=0)) is None
+
+
+def test_check_every_is_validated():
+    with pytest.raises(ConfigError, match="check_every"):
+        load_config("default", ["tracking.check_every=0"])
+
+
+# ------------------------------------------------------------------------------ tracking
+def test_tracking_result_does_not_depend_on_how_often_losses_are_read():
+    gmap = wall_map()
+    gt = small_motion(0.03, 0.02)
+    rgb, depth = observe(gmap, gt)
+    init = torch.eye(4)
+    base = {"iters": 150, "lr_rotation": 2e-3, "lr_translation": 2e-3, "early_stop_patience": 10, "early_stop_rel": 1e-4}
+    every = track_frame(gmap, rgb, depth, K, init, TrackingConfig(**base, check_every=1), SETTINGS)
+    lagged = track_frame(gmap, rgb, depth, K, init, TrackingConfig(**base, check_every=6), SETTINGS)
+    assert every.iterations < 150 and every.iterations % 6  # early stopping happened, between two reads
+    assert lagged.iterations == every.iterations
+    assert lagged.loss == every.loss and lagged.initial_loss == every.initial_loss
+    assert torch.equal(lagged.w2c, every.w2c)
+    # and the tracker did its job: closer to the true pose than it started
+    def centre_error(w2c):
+        return float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(gt)[:3, 3]).norm())
+
+    assert centre_error(every.w2c) < 0.3 * centre_error(init)
+
+
+# ------------------------------------------------------------------------------ mapping
+@pytest.mark.parametrize("headroom", [None, 1.0])
+def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom):
+    """With the default headroom, and with none (views that meet more tiles than the calibrating
+    one overflow, and the mapping is redone), the map equals that of exactly sized renders."""
+    overflows = []
+    if headroom is not None:
+        class TightBudget(mapping.IntersectionBudget):
+            def __init__(self, headroom=1.0):
+                super().__init__(1.0)
+
+            def end(self):
+                ok = super().end()
+                overflows.append(not ok)
+                return ok
+
+        monkeypatch.setattr(mapping, "IntersectionBudget", TightBudget)
+    gmap = wall_map(1)
+    views = [small_motion(0.5, 0.3), torch.eye(4), small_motion(0.1, 0.05), small_motion(-0.15, -0.08)]
+    frames = [Keyframe(i, w, *observe(wall_map(2), w)) for i, w in enumerate(views)]
+    cfg = MappingConfig(iters=6)
+    budgeted = gmap.select(torch.ones(len(gmap), dtype=torch.bool))  # a copy
+    result = map_frames(budgeted, frames, K, cfg, SETTINGS, torch.Generator().manual_seed(5))
+    params, loss = _optimise_map(gmap, frames, K, cfg, SETTINGS, torch.Generator().manual_seed(5), 6, None)
+    assert result.loss == float(loss.detach())
+    for name, value in params.items():
+        assert torch.equal(getattr(budgeted, name), value.detach()), name
+    assert not torch.equal(budgeted.means, gmap.means)  # it did optimise
+    if headroom is not None:
+        assert overflows[0] and not overflows[-1]  # an overflow, then a redo that fitted
