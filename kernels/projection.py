@@ -39,8 +39,11 @@ def project_gaussians(
     o = 1.0 / (1.0 + wp.exp(-opacity_logits[i]))
     opacity[i] = o
     depth[i] = z
+    # every output is written for every Gaussian (culled ones get zeros): the buffers need no clearing
     tile_count[i] = 0
     tile_rect[i] = wp.vec4i(0, 0, 0, 0)
+    xy[i] = wp.vec2(0.0, 0.0)
+    sigma[i] = wp.vec2(0.0, 0.0)
     if z < near or o <= min_alpha:
         return
     r = wp.exp(log_radii[i])
@@ -83,15 +86,18 @@ def project_gaussians_backward(
     grad_depth: wp.array(dtype=float),  # [N]
     grad_opacity: wp.array(dtype=float),  # [N] d loss / d opacity
     want_pose: int,
-    # outputs (accumulated)
+    # outputs, written for every Gaussian
     grad_means: wp.array(dtype=wp.vec3),  # [N]
     grad_log_radii: wp.array(dtype=float),  # [N]
     grad_opacity_logits: wp.array(dtype=float),  # [N]
     grad_w2c_partial: wp.array(dtype=wp.mat44),  # [POSE_GRAD_SLOTS] partial sums, zeroed
 ):
     i = wp.tid()
-    if tile_count[i] == 0:
-        return  # culled: it reached no pixel, so every gradient is zero
+    if tile_count[i] == 0:  # culled: it reached no pixel, so every gradient is zero
+        grad_means[i] = wp.vec3(0.0, 0.0, 0.0)
+        grad_log_radii[i] = 0.0
+        grad_opacity_logits[i] = 0.0
+        return
     E = w2c[0]
     mu = means[i]
     p = wp.transform_point(E, mu)
@@ -106,10 +112,10 @@ def project_gaussians_backward(
     gpz = grad_depth[i] - inv_z * inv_z * (g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1] + (g_s[0] * fx + g_s[1] * fy) * r)
     gp = wp.vec3(gpx, gpy, gpz)
     R = wp.mat33(E[0, 0], E[0, 1], E[0, 2], E[1, 0], E[1, 1], E[1, 2], E[2, 0], E[2, 1], E[2, 2])
-    grad_means[i] = grad_means[i] + wp.transpose(R) * gp
-    grad_log_radii[i] = grad_log_radii[i] + (g_s[0] * fx + g_s[1] * fy) * inv_z * r
+    grad_means[i] = wp.transpose(R) * gp
+    grad_log_radii[i] = (g_s[0] * fx + g_s[1] * fy) * inv_z * r
     o = opacity[i]
-    grad_opacity_logits[i] = grad_opacity_logits[i] + grad_opacity[i] * o * (1.0 - o)
+    grad_opacity_logits[i] = grad_opacity[i] * o * (1.0 - o)
     if want_pose != 0:
         g = wp.mat44(
             gpx * mu[0], gpx * mu[1], gpx * mu[2], gpx,

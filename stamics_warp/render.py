@@ -176,6 +176,11 @@ def _zeros(shape, dtype, device):
     return wp.zeros(shape, dtype=dtype, device=device)
 
 
+def _empty(shape, dtype, device):
+    # for buffers a kernel overwrites entirely: clearing them would be one more launch per render
+    return wp.empty(shape, dtype=dtype, device=device)
+
+
 def raster_forward(
     means: wp.array,  # [N] vec3
     log_radii: wp.array,  # [N]
@@ -197,12 +202,12 @@ def raster_forward(
     st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
     n = means.shape[0]
     K = intrinsics
-    st.xy = _zeros(n, wp.vec2, device)
-    st.sigma = _zeros(n, wp.vec2, device)
-    st.depth = _zeros(n, float, device)
-    st.opacity = _zeros(n, float, device)
-    st.tile_rect = _zeros(n, wp.vec4i, device)
-    st.tile_count = _zeros(n, wp.int32, device)
+    st.xy = _empty(n, wp.vec2, device)
+    st.sigma = _empty(n, wp.vec2, device)
+    st.depth = _empty(n, float, device)
+    st.opacity = _empty(n, float, device)
+    st.tile_rect = _empty(n, wp.vec4i, device)
+    st.tile_count = _empty(n, wp.int32, device)
     num_tiles = st.tiles_x * st.tiles_y
     st.tile_start = _zeros(num_tiles, wp.int32, device)
     st.tile_end = _zeros(num_tiles, wp.int32, device)
@@ -215,7 +220,7 @@ def raster_forward(
             outputs=[st.xy, st.sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
             device=device, record_tape=False,
         )
-        inclusive = _zeros(n, wp.int32, device)
+        inclusive = _empty(n, wp.int32, device)
         wp.utils.array_scan(st.tile_count, inclusive, inclusive=True)
         if budget is None or budget._calibrating:
             capacity = int(inclusive[n - 1 : n].numpy()[0])  # the host sync a budget saves
@@ -224,9 +229,9 @@ def raster_forward(
         else:
             capacity = budget.capacity
     st.capacity = capacity
-    st.sorted_ids = _zeros(max(2 * capacity, 1), wp.int32, device)
+    st.sorted_ids = _empty(max(2 * capacity, 1), wp.int32, device)
     if capacity > 0:
-        keys = _zeros(2 * capacity, wp.int64, device)
+        keys = _empty(2 * capacity, wp.int64, device)
         wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, inclusive, st.tiles_x, capacity],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
         tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
@@ -238,11 +243,12 @@ def raster_forward(
         wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity],
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
     p = K.width * K.height
-    st.out_values = wp.zeros(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
-    st.out_depth = wp.zeros(p, dtype=float, device=device, requires_grad=outputs_require_grad)
-    st.out_depth_sq = _zeros(p, float, device)
-    st.out_transmittance = _zeros(p, float, device)
-    st.out_last = _zeros(p, wp.int32, device)
+    # every pixel is written (the arrays are exactly H * W)
+    st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
+    st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=outputs_require_grad)
+    st.out_depth_sq = _empty(p, float, device)
+    st.out_transmittance = _empty(p, float, device)
+    st.out_last = _empty(p, wp.int32, device)
     wp.launch(
         fwd, dim=num_tiles * st.tile * st.tile,
         inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, values,
@@ -270,19 +276,23 @@ def raster_backward(
     vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile)
     n = st.means.shape[0]
     K = st.intrinsics
+    drawn = n > 0 and st.capacity > 0
+    # the projection backward writes every Gaussian's means/radius/opacity gradient; the others
+    # are accumulated with atomics (or stay zero when nothing is drawn)
+    per_gaussian = _empty if drawn else _zeros
+    out = {
+        "values": _zeros(n, vecF, device),
+        "means": per_gaussian(n, wp.vec3, device),
+        "log_radii": per_gaussian(n, float, device),
+        "opacity_logits": per_gaussian(n, float, device),
+        "w2c": _zeros(1, wp.mat44, device),
+    }
+    if not drawn:
+        return out
     g_xy = _zeros(n, wp.vec2, device)
     g_sigma = _zeros(n, wp.vec2, device)
     g_depth = _zeros(n, float, device)
     g_opacity = _zeros(n, float, device)
-    out = {
-        "values": _zeros(n, vecF, device),
-        "means": _zeros(n, wp.vec3, device),
-        "log_radii": _zeros(n, float, device),
-        "opacity_logits": _zeros(n, float, device),
-        "w2c": _zeros(1, wp.mat44, device),
-    }
-    if n == 0 or st.capacity == 0:
-        return out
     pose_partial = _zeros(int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device)
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
