@@ -5,6 +5,8 @@ Gaussian is axis aligned with standard deviations (fx r / d, fy r / d).
 """
 import warp as wp
 
+from stamics_warp.kernels.lanes import lane_sum
+
 POSE_GRAD_SLOTS = wp.constant(1024)
 
 @wp.kernel
@@ -129,13 +131,20 @@ def project_gaussians_backward(
 
 
 @wp.kernel
-def sum_pose_slots(partial: wp.array(dtype=wp.mat44), out: wp.array(dtype=wp.mat44)):
-    # One thread per matrix entry (launch dim 16): a single thread adding 1024 matrices took
-    # 0.38 ms of a 6.9 ms tracking iteration (H200).
-    e = wp.tid()
+def sum_pose_slots(partial: wp.array(dtype=wp.mat44), lanes: int, out: wp.array(dtype=wp.mat44)):
+    # ``lanes`` threads per matrix entry (launch dim 16 x lanes): on CUDA the 32 lanes of a warp
+    # split the slots and add their sums with lane_sum; on the CPU (lanes = 1) one thread adds
+    # all. One thread per entry on CUDA took 0.23 ms of a 7 ms tracking iteration (H100).
+    tid = wp.tid()
+    e = tid // lanes
+    lane = tid - e * lanes
     r = e // 4
     c = e - r * 4
     acc = float(0.0)
-    for k in range(POSE_GRAD_SLOTS):
+    k = lane
+    while k < POSE_GRAD_SLOTS:
         acc += partial[k][r, c]
-    out[0][r, c] = acc
+        k += lanes
+    acc = lane_sum(acc)
+    if lane == 0:
+        out[0][r, c] = acc

@@ -12,6 +12,7 @@ the same Gaussians in the same process.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import resource
 import sys
@@ -107,22 +108,26 @@ def main() -> None:
     ap.add_argument("--resolutions", nargs="*", default=list(RESOLUTIONS))
     ap.add_argument("--repeats", type=int, default=None, help="timed runs, best taken (default: 20 cuda, 2 cpu)")
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization where importable")
+    ap.add_argument("--tiles", nargs="*", type=int, default=[0],
+                    help="tile sizes to time (0: the device default, 16 on CUDA and 4 on the CPU)")
     args = ap.parse_args()
     wp.init()
     devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() and wp.is_cuda_available() else []))
-    settings = RenderSettings(check_inputs=False)  # as inside the SLAM loops
     rows = []
     for device in devices:
         name = torch.cuda.get_device_name() if device.startswith("cuda") else "CPU (Warp runs a CPU launch on one thread)"
         repeats = args.repeats or (20 if device.startswith("cuda") else 2)
         for res in args.resolutions:
             K = RESOLUTIONS[res]
-            for n in args.counts:
-                scene = make_scene(n, K, device)
+            for n, tile in itertools.product(args.counts, args.tiles):
+                if tile == args.tiles[0]:
+                    scene = make_scene(n, K, device)
+                settings = RenderSettings(check_inputs=False, tile_size=tile or None)  # as inside the SLAM loops
                 f = time_ms(lambda: ours(scene, K, settings, False), device, repeats)
                 fb = time_ms(lambda: ours(scene, K, settings, True), device, repeats)
-                row = [name, res, f"{n:,}", f"{f:.2f}", f"{fb:.2f}", f"{peak_memory_mb(device):.0f}"]
-                if args.gsplat and device.startswith("cuda"):
+                row = [name, res, f"{n:,}", str(settings.tile_for(device)), f"{f:.2f}", f"{fb:.2f}",
+                       f"{peak_memory_mb(device):.0f}"]
+                if args.gsplat and device.startswith("cuda") and tile == args.tiles[0]:
                     try:
                         gf = time_ms(lambda: gsplat_fn(scene, K, False), device, repeats)
                         gfb = time_ms(lambda: gsplat_fn(scene, K, True), device, repeats)
@@ -131,7 +136,7 @@ def main() -> None:
                         row += [f"n/a ({type(exc).__name__})", ""]
                 rows.append(row)
                 print(" | ".join(row), flush=True)
-    header = ["device", "resolution", "Gaussians", "forward ms", "fwd+bwd ms", "peak MB"]
+    header = ["device", "resolution", "Gaussians", "tile", "forward ms", "fwd+bwd ms", "peak MB"]
     if args.gsplat:
         header += ["gsplat fwd ms", "gsplat fwd+bwd ms"]
     print()

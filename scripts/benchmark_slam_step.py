@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--profile", action="store_true", help="print the top GPU kernels per iteration kind")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. --set render.tile_size=8 (repeatable)")
     args = ap.parse_args()
 
     from stamics_warp.camera import pose_matrix
@@ -37,18 +39,18 @@ def main() -> None:
     from stamics_warp.mapping import initial_map, mapping_loss
     from stamics_warp.keyframes import Keyframe
     from stamics_warp.mapping import map_frames
-    from stamics_warp.render import IntersectionBudget, RenderSettings, render
+    from stamics_warp.render import IntersectionBudget, render
     from stamics_warp.tracking import track_frame
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
     from stamics_warp.tracking import quat_trans_from_w2c, tracking_loss, tracking_mask
 
-    cfg = load_config(args.cfg, [f"device={args.device}"])
+    cfg = load_config(args.cfg, [f"device={args.device}", *args.set])
     device = choose_device(cfg.device)
     ds = open_sequence(cfg, args.data, progress=False)
     rgb, depth = frame_tensors(ds[0], device)
     K = ds.intrinsics
     gmap = initial_map(rgb, depth, torch.eye(4, device=device), K, cfg.init)
-    settings = RenderSettings(check_inputs=False)
+    settings = cfg.render.settings()
 
     def sync():
         if device.type == "cuda":
@@ -143,7 +145,7 @@ def main() -> None:
     map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0))
     sync()
     rows[1][1]["module"] = (time.perf_counter() - t0) / cfg.mapping.iters
-    print(f"\n{name}, {ds.name} {K.width}x{K.height}, {len(gmap):,} Gaussians\n")
+    print(f"\n{name}, {ds.name} {K.width}x{K.height}, {len(gmap):,} Gaussians, {settings.tile_for(str(device))}px tiles\n")
     print("| iteration | render fwd ms | loss ms | backward ms | optimiser ms | sum of phases ms | loop ms, exact sizes "
           "| loop ms, budget | track_frame / map_frames ms |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -76,6 +76,13 @@ class InitConfig:
     radius_scale: float = 1.0
 
 
+class PoseParametrization(str, enum.Enum):
+    """What tracking optimises besides the rotation quaternion."""
+
+    W2C_TRANSLATION = "w2c_translation"  # t of world-to-camera [R | t] (SplaTAM)
+    CAMERA_CENTRE = "camera_centre"  # c, with t = -R c: a rotation leaves the centre where it is
+
+
 @dataclass
 class TrackingConfig:
     """Camera tracking with the map fixed.
@@ -92,6 +99,8 @@ class TrackingConfig:
         early_stop_patience: stop when the loss has not improved for this many iterations
             (0 disables early stopping).
         early_stop_rel: an improvement below this fraction of the loss does not count.
+        parametrization: w2c_translation (SplaTAM) or camera_centre; lr_translation applies to
+            whichever it is.
         check_every: iterations between reads of the losses on the host, where early stopping is
             decided; results do not depend on it (the iterations run past the stopping point are
             discarded), speed does: each read waits for the GPU.
@@ -110,6 +119,7 @@ class TrackingConfig:
     early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
     check_every: int = 5
+    parametrization: PoseParametrization = PoseParametrization.W2C_TRANSLATION
     use_gt_pose: bool = False
     constant_velocity: bool = True
     max_step_m: float = 0.5
@@ -180,6 +190,28 @@ class DensifyConfig:
 
 
 @dataclass
+class RenderConfig:
+    """Rasterizer settings of the SLAM loop (the compositing constants are RenderSettings').
+
+    Attributes:
+        tile_size: tile edge in pixels; null picks the device default (16 on CUDA, 4 on the
+            CPU). On CUDA a tile must fill whole warps: 8, 16, 24 or 32.
+    """
+
+    tile_size: int | None = None
+
+    def __post_init__(self):
+        if self.tile_size is not None and not 1 <= self.tile_size <= 32:
+            raise ValueError(f"tile_size must be in [1, 32] or null, got {self.tile_size}")
+
+    def settings(self, check_inputs: bool = False):
+        """The RenderSettings these describe (inputs unchecked by default: the loops check once)."""
+        from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
+
+        return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size)
+
+
+@dataclass
 class OutputConfig:
     """What a run writes.
 
@@ -209,6 +241,7 @@ class SLAMConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     densify: DensifyConfig = field(default_factory=DensifyConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
     semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 

@@ -12,9 +12,9 @@ import torch
 
 from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
-from stamics_warp.eval.image import ssim
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.keyframes import Keyframe, backproject
+from stamics_warp.losses import fused_ssim
 from stamics_warp.render import IntersectionBudget, RenderSettings, render, render_map
 
 
@@ -89,7 +89,7 @@ def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig
     color_l1 = (out.color - rgb).abs().mean()
     color = (1.0 - cfg.ssim_weight) * color_l1
     if cfg.ssim_weight > 0:
-        color = color + cfg.ssim_weight * (1.0 - ssim(out.color.clamp(0, 1), rgb, check_finite=False))
+        color = color + cfg.ssim_weight * (1.0 - fused_ssim(out.color.clamp(0, 1), rgb))
     # Observed surfaces are opaque: pull the silhouette to 1 where depth was measured.
     coverage = masked_mean(1.0 - out.silhouette, valid)
     return cfg.depth_weight * depth_l1 + cfg.color_weight * color + cfg.silhouette_weight * coverage

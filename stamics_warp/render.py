@@ -311,7 +311,9 @@ def raster_backward(
         device=device, record_tape=False,
     )
     if want_pose:
-        wp.launch(sum_pose_slots, dim=16, inputs=[pose_partial], outputs=[out["w2c"]], device=device, record_tape=False)
+        lanes = 32 if device.startswith("cuda") else 1
+        wp.launch(sum_pose_slots, dim=16 * lanes, inputs=[pose_partial, lanes], outputs=[out["w2c"]], device=device,
+                  record_tape=False)
     return out
 
 

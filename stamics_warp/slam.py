@@ -21,7 +21,7 @@ from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_datase
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
 from stamics_warp.mapping import densify, initial_map, map_frames, map_is_finite, prune
-from stamics_warp.render import RenderSettings, check_render_inputs
+from stamics_warp.render import check_render_inputs
 from stamics_warp.tracking import constant_velocity, track_frame
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -163,7 +163,7 @@ def run_slam(
     ds = open_sequence(cfg, data_root, progress)
     K = ds.intrinsics
     n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)
-    settings = RenderSettings(check_inputs=False)
+    settings = cfg.render.settings()
     gen = torch.Generator().manual_seed(cfg.seed)
     ckpt_path = out / CHECKPOINT_NAME
 

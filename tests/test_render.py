@@ -331,8 +331,9 @@ def _render_with_grads(scene: dict, w2c: torch.Tensor, budget=None):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_budget_render_equals_exact_render(device):
-    """Renders sized by a budget (no host sync, padded sort) equal exactly sized ones, outputs
-    and gradients, bit for bit."""
+    """Renders sized by a budget (no host sync, padded sort) equal exactly sized ones: outputs
+    bit for bit, gradients too on the CPU (on CUDA the order of the backward's atomic additions
+    varies from run to run, so there they agree to rounding)."""
     scene = {k: v.to(device) for k, v in random_scene(11).items()}
     w2c = torch.eye(4, device=device)
     exact, g_exact = _render_with_grads(scene, w2c)
@@ -343,7 +344,10 @@ def test_budget_render_equals_exact_render(device):
         for name in FIELDS:
             assert torch.equal(getattr(out, name), getattr(exact, name)), name
         for name in g:
-            assert torch.equal(g[name], g_exact[name]), name
+            if device == "cpu":
+                assert torch.equal(g[name], g_exact[name]), name
+            else:
+                assert torch.allclose(g[name], g_exact[name], rtol=1e-5, atol=1e-6 * g_exact[name].abs().max().item()), name
     assert budget.end()
 
 

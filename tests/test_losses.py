@@ -1,0 +1,64 @@
+"""The fused SSIM loss against the PyTorch SSIM of eval/image.py and finite differences."""
+from __future__ import annotations
+
+import pytest
+import torch
+import warp as wp
+
+from stamics_warp.eval.image import ssim
+from stamics_warp.losses import fused_ssim
+
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device"))]
+
+
+def image_pair(seed: int, h: int = 23, w: int = 31, c: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.rand(h, w, c, generator=g)
+    img = (ref + 0.2 * torch.randn(h, w, c, generator=g)).clamp(0, 1)  # related, as a render is to its frame
+    return img, ref
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_value_and_gradient_match_reference(device, seed):
+    img, ref = (t.to(device) for t in image_pair(seed))
+    a = img.clone().requires_grad_(True)
+    value = fused_ssim(a, ref)
+    (2.0 * value).backward()
+    b = img.double().clone().requires_grad_(True)
+    expected = ssim(b, ref.double())
+    (2.0 * expected).backward()
+    assert abs(value.item() - expected.item()) < 1e-5
+    assert torch.allclose(a.grad.double(), b.grad, atol=1e-6 * b.grad.abs().max().item() + 1e-9, rtol=1e-3)
+
+
+def test_gradient_matches_finite_differences():
+    img, ref = image_pair(2, h=15, w=17, c=2)
+    x = img.clone().requires_grad_(True)
+    fused_ssim(x, ref, window=5).backward()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        idx = tuple(int(torch.randint(0, n, (1,), generator=g)) for n in img.shape)
+        eps = 1e-3
+        up, down = img.clone(), img.clone()
+        up[idx] += eps
+        down[idx] -= eps
+        fd = (fused_ssim(up, ref, window=5) - fused_ssim(down, ref, window=5)).item() / (2 * eps)
+        assert abs(fd - x.grad[idx].item()) < 2e-3 * x.grad.abs().max().item() + 1e-5, idx
+
+
+def test_identical_images_score_one():
+    _, ref = image_pair(3)
+    assert abs(fused_ssim(ref, ref).item() - 1.0) < 1e-6
+
+
+@pytest.mark.parametrize("img, ref, message", [
+    (torch.rand(20, 20, 3), torch.rand(20, 21, 3), "one shape"),
+    (torch.rand(20, 20), torch.rand(20, 20), "one shape"),
+    (torch.rand(8, 20, 3), torch.rand(8, 20, 3), "at least 11x11"),
+    (torch.rand(20, 20, 3).double(), torch.rand(20, 20, 3).double(), "float32"),
+])
+def test_bad_input_raises_value_error(img, ref, message):
+    with pytest.raises(ValueError, match=message):
+        fused_ssim(img, ref)
