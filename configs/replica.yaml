@@ -16,3 +16,6 @@ mapping:
   first_frame_iters: 300
   window: 24
   scene_radius_divisor: 3.0
+output:
+  # SplaTAM's evaluation frames (its eval_every), for the splatam_* metrics
+  splatam_eval_every: 5

@@ -13,3 +13,6 @@ mapping:
   iters: 30
   window: 10
   scene_radius_divisor: 2.0
+output:
+  # SplaTAM's evaluation frames (its eval_every), for the splatam_* metrics
+  splatam_eval_every: 500

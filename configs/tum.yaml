@@ -20,3 +20,6 @@ mapping:
   first_frame_iters: 300
   window: 20
   scene_radius_divisor: 2.0
+output:
+  # SplaTAM's evaluation frames (its eval_every), for the splatam_* metrics
+  splatam_eval_every: 500

@@ -218,12 +218,16 @@ class OutputConfig:
     Attributes:
         checkpoint_every: write checkpoint.pt every this many frames (and at the end).
         eval_every: evaluate rendering on every this-many-th frame at the end.
+        splatam_eval_every: also compute the ``splatam_*`` metrics as SplaTAM's evaluation does,
+            on every this-many-th frame (its eval_every: 5 on Replica, 500 on TUM and ScanNet,
+            i.e. the first frame only; 0 skips them).
         image_frames: how many rendered-vs-observed pictures to save.
         export_usd, export_ply: export the final map.
     """
 
     checkpoint_every: int = 5
     eval_every: int = 1
+    splatam_eval_every: int = 0
     image_frames: int = 3
     export_usd: bool = True
     export_ply: bool = True

@@ -14,7 +14,7 @@ from tqdm import tqdm
 from stamics_warp.camera import invert_poses
 from stamics_warp.data import RGBDDataset
 from stamics_warp.data.base import relative_poses
-from stamics_warp.eval.image import depth_l1, ms_ssim, psnr, ssim
+from stamics_warp.eval.image import MaskMode, depth_l1, ms_ssim, psnr, ssim
 from stamics_warp.eval.trajectory import ate, write_tum
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.render import RenderSettings, render_map
@@ -32,21 +32,28 @@ def _lpips_model(device):
 
 def evaluate_rendering(
     gmap: GaussianMap, ds: RGBDDataset, w2c: list[torch.Tensor], device: torch.device, every: int = 1,
-    settings: RenderSettings = RenderSettings(check_inputs=False), progress: bool = True,
+    settings: RenderSettings = RenderSettings(check_inputs=False), progress: bool = True, splatam_every: int = 0,
 ) -> tuple[dict, list[tuple[int, np.ndarray]]]:
-    """Render the final map at every ``every``-th estimated pose and compare with the frames.
+    """Render the final map at the estimated poses and compare with the frames.
 
-    PSNR and depth L1 use pixels with valid observed depth (the reference protocol); SSIM and
-    LPIPS the whole image. Returns (metrics, [(frame, picture)] for a few frames).
+    Every ``every``-th frame: PSNR and depth L1 over pixels with valid observed depth, SSIM,
+    MS-SSIM and LPIPS on the whole image. Every ``splatam_every``-th frame (0: none), the
+    ``splatam_*`` figures as SplaTAM's evaluation computes them, to compare with its tables: both
+    images zeroed where depth is missing, PSNR over all pixels, MS-SSIM and LPIPS of the zeroed
+    images, depth L1 over valid pixels (SplaTAM evaluates every 5th frame on Replica, only the
+    first on TUM and ScanNet). Returns (metrics, [(frame, picture)] for a few frames).
     """
     from stamics_warp.eval.lpips import lpips
 
     model = _lpips_model(device)
     rows = {"psnr_db": [], "ssim": [], "ms_ssim": [], "lpips": [], "depth_l1_cm": []}
+    ref_rows = {"splatam_psnr_db": [], "splatam_ms_ssim": [], "splatam_lpips": [], "splatam_depth_l1_cm": []}
     pictures = []
     indices = list(range(0, len(w2c), max(1, every)))
+    ref_indices = list(range(0, len(w2c), splatam_every)) if splatam_every > 0 else []
     picture_at = set(indices[:: max(1, len(indices) // 3)][:3]) if indices else set()
-    for i in tqdm(indices, desc="evaluate", unit="frame", disable=not progress, leave=False):
+    for i in tqdm(sorted(set(indices) | set(ref_indices)), desc="evaluate", unit="frame", disable=not progress,
+                  leave=False):
         frame = ds[i]
         rgb = torch.from_numpy(frame.rgb).to(device)
         depth = torch.from_numpy(frame.depth).to(device)
@@ -54,17 +61,30 @@ def evaluate_rendering(
             out = render_map(gmap, w2c[i].to(device), ds.intrinsics, settings)
         img = out.color.clamp(0, 1)
         valid = depth > 0
-        rows["psnr_db"].append(float(psnr(img, rgb, mask=valid)))
-        rows["ssim"].append(float(ssim(img, rgb)))
-        if min(img.shape[:2]) > 160:
-            rows["ms_ssim"].append(float(ms_ssim(img, rgb)))
-        if model is not None:
-            rows["lpips"].append(float(lpips(img, rgb, model=model)))
-        rows["depth_l1_cm"].append(100.0 * float(depth_l1(out.depth, depth, mask=valid)))
+        depth_l1_cm = 100.0 * float(depth_l1(out.depth, depth, mask=valid))
+        if i in indices:
+            rows["psnr_db"].append(float(psnr(img, rgb, mask=valid)))
+            rows["ssim"].append(float(ssim(img, rgb)))
+            if min(img.shape[:2]) > 160:
+                rows["ms_ssim"].append(float(ms_ssim(img, rgb)))
+            if model is not None:
+                rows["lpips"].append(float(lpips(img, rgb, model=model)))
+            rows["depth_l1_cm"].append(depth_l1_cm)
+        if i in ref_indices:
+            m = valid.unsqueeze(-1).to(img.dtype)
+            ref_rows["splatam_psnr_db"].append(float(psnr(img, rgb, mask=valid, mask_mode=MaskMode.ZERO_FILL)))
+            if min(img.shape[:2]) > 160:
+                ref_rows["splatam_ms_ssim"].append(float(ms_ssim(img * m, rgb * m)))
+            if model is not None:
+                ref_rows["splatam_lpips"].append(float(lpips(img * m, rgb * m, model=model)))
+            ref_rows["splatam_depth_l1_cm"].append(depth_l1_cm)
         if i in picture_at:
             pictures.append((i, comparison_picture(frame.rgb, frame.depth, img.cpu().numpy(), out.depth.cpu().numpy())))
     metrics = {k: (float(np.mean(v)) if v else None) for k, v in rows.items()}
     metrics["evaluated_frames"] = len(indices)
+    if ref_indices:
+        metrics.update({k: (float(np.mean(v)) if v else None) for k, v in ref_rows.items()})
+        metrics["splatam_evaluated_frames"] = ref_indices
     return metrics, pictures
 
 
@@ -131,7 +151,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                 metrics.update(ate_rmse_cm=100 * res.rmse_m, ate_mean_cm=100 * res.mean_m,
                                ate_median_cm=100 * res.median_m, ate_max_cm=100 * res.max_m)
     cv2.imwrite(str(out / "trajectory.png"), trajectory_picture(est_c2w, gt))
-    render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, progress=progress)
+    render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, progress=progress,
+                                                  splatam_every=cfg.output.splatam_eval_every)
     metrics.update(render_metrics)
     (out / "renders").mkdir(exist_ok=True)
     for i, pic in pictures[: cfg.output.image_frames]:

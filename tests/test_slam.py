@@ -157,3 +157,25 @@ def test_losses_without_mask_indexing_match_indexed_definitions():
                     + mcfg.color_weight * (out.color - rgb).abs().mean()
                     + mcfg.silhouette_weight * (1 - sil)[valid].mean())
     assert torch.allclose(mapping_loss(out, rgb, depth, mcfg), expected_map, rtol=1e-5)
+
+
+def test_splatam_protocol_metrics(small_scene, full_run):
+    """splatam_* figures: every n-th frame, images zeroed where depth is missing, PSNR over all
+    pixels (SplaTAM's evaluation), computed here by hand from the same renders."""
+    from stamics_warp.data import DatasetKind, LoadOptions, open_dataset
+    from stamics_warp.outputs import evaluate_rendering
+    from stamics_warp.render import render_map
+
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    w2c = [torch.from_numpy(np.linalg.inv(c)).float() for c in full_run.est_c2w]
+    metrics, _ = evaluate_rendering(full_run.gmap, ds, w2c, torch.device("cpu"), every=1, progress=False, splatam_every=2)
+    assert metrics["splatam_evaluated_frames"] == [0, 2, 4]
+    expected = []
+    for i in (0, 2, 4):
+        frame = ds[i]
+        img = render_map(full_run.gmap, w2c[i], ds.intrinsics).color.clamp(0, 1).numpy()
+        valid = (frame.depth > 0)[..., None]
+        mse = np.mean((img * valid - frame.rgb * valid) ** 2)
+        expected.append(10 * np.log10(1.0 / mse))
+    assert abs(metrics["splatam_psnr_db"] - float(np.mean(expected))) < 1e-3
+    assert metrics["evaluated_frames"] == FRAMES
