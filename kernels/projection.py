@@ -28,7 +28,7 @@ def project_gaussians(
     min_alpha: float,
     # outputs
     xy: wp.array(dtype=wp.vec2),  # [N] screen-space centre (pixel units, pixel centres at integers)
-    sigma: wp.array(dtype=wp.vec2),  # [N] screen-space std (x, y)
+    inv_sigma: wp.array(dtype=wp.vec2),  # [N] 1 / screen-space std (x, y)
     depth: wp.array(dtype=float),  # [N] camera z
     opacity: wp.array(dtype=float),  # [N] sigmoid(logit)
     tile_rect: wp.array(dtype=wp.vec4i),  # [N] tiles [x0, y0, x1, y1)
@@ -45,7 +45,7 @@ def project_gaussians(
     tile_count[i] = 0
     tile_rect[i] = wp.vec4i(0, 0, 0, 0)
     xy[i] = wp.vec2(0.0, 0.0)
-    sigma[i] = wp.vec2(0.0, 0.0)
+    inv_sigma[i] = wp.vec2(0.0, 0.0)
     if z < near or o <= min_alpha:
         return
     r = wp.exp(log_radii[i])
@@ -55,7 +55,7 @@ def project_gaussians(
     sx = fx * r * inv_z
     sy = fy * r * inv_z
     xy[i] = wp.vec2(u, v)
-    sigma[i] = wp.vec2(sx, sy)
+    inv_sigma[i] = wp.vec2(1.0 / sx, 1.0 / sy)
     # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.
     ext = wp.sqrt(2.0 * wp.log(o / min_alpha))
     ts = float(tile_size)

@@ -7,6 +7,7 @@ of 3 + C floats: C and the tile size are fixed when the kernels are built
 
 Forward, per pixel, over the tile's Gaussians sorted by depth:
     alpha_i = min(alpha_max, o_i exp(-((x-u_i)^2/sx_i^2 + (y-v_i)^2/sy_i^2) / 2)); skip if < min_alpha
+    (the projection hands over 1/sx, 1/sy: the per-pixel loops multiply instead of dividing)
     stop before the Gaussian that would bring T below t_eps
     C = sum_i alpha_i T_i c_i, D = sum_i alpha_i T_i d_i, A = 1 - T_final.
 Backward walks the same Gaussians in reverse from the last one used and recovers
@@ -43,7 +44,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         tile_end: wp.array(dtype=wp.int32),  # [tiles]
         sorted_ids: wp.array(dtype=wp.int32),  # [M]
         xy: wp.array(dtype=wp.vec2),  # [N]
-        sigma: wp.array(dtype=wp.vec2),  # [N]
+        inv_sigma: wp.array(dtype=wp.vec2),  # [N] 1 / screen-space std (multiplications, not divisions, per pixel)
         depth: wp.array(dtype=float),  # [N]
         opacity: wp.array(dtype=float),  # [N]
         values: wp.array(dtype=vecF),  # [N] colour + features
@@ -78,9 +79,9 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         for k in range(start, end):
             g = sorted_ids[k]
             c = xy[g]
-            s = sigma[g]
-            dx = (fpx - c[0]) / s[0]
-            dy = (fpy - c[1]) / s[1]
+            s = inv_sigma[g]
+            dx = (fpx - c[0]) * s[0]
+            dy = (fpy - c[1]) * s[1]
             a = wp.min(alpha_max, opacity[g] * wp.exp(-0.5 * (dx * dx + dy * dy)))
             if a < min_alpha:
                 continue
@@ -105,7 +106,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
         xy: wp.array(dtype=wp.vec2),
-        sigma: wp.array(dtype=wp.vec2),
+        inv_sigma: wp.array(dtype=wp.vec2),
         depth: wp.array(dtype=float),
         opacity: wp.array(dtype=float),
         values: wp.array(dtype=vecF),
@@ -156,9 +157,9 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         while k >= start:
             g = sorted_ids[k]
             c = xy[g]
-            s = sigma[g]
-            dx = (fpx - c[0]) / s[0]
-            dy = (fpy - c[1]) / s[1]
+            s = inv_sigma[g]
+            dx = (fpx - c[0]) * s[0]
+            dy = (fpy - c[1]) * s[1]
             gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
             o = opacity[g]
             a_raw = o * gauss
@@ -170,23 +171,23 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
             g_xy = wp.vec2()
             g_s = wp.vec2()
             if used:
-                one_minus = 1.0 - a
-                T = T / one_minus  # transmittance in front of this Gaussian
+                inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
+                T = T * inv_om  # transmittance in front of this Gaussian
                 w = a * T
                 val = values[g]
                 d = depth[g]
                 g_val = w * gC
                 g_d = w * gD
                 # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
-                g_a = wp.dot(T * val - behind / one_minus, gC) + (T * d - behind_d / one_minus) * gD
-                g_a += gA * T_final / one_minus
+                g_a = wp.dot(T * val - behind * inv_om, gC) + (T * d - behind_d * inv_om) * gD
+                g_a += gA * T_final * inv_om
                 behind = behind + w * val
                 behind_d += w * d
                 if a_raw <= alpha_max:  # clamped: alpha does not depend on the Gaussian there
                     g_o = g_a * gauss
                     g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
-                    g_xy = wp.vec2(g_q * dx / s[0], g_q * dy / s[1])
-                    g_s = wp.vec2(g_q * dx * dx / s[0], g_q * dy * dy / s[1])
+                    g_xy = wp.vec2(g_q * dx * s[0], g_q * dy * s[1])
+                    g_s = wp.vec2(g_q * dx * dx * s[0], g_q * dy * dy * s[1])  # d loss / d sigma
             k -= 1
             if lane_any(int(used)) == 0:
                 continue

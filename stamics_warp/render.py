@@ -203,7 +203,7 @@ def raster_forward(
     n = means.shape[0]
     K = intrinsics
     st.xy = _empty(n, wp.vec2, device)
-    st.sigma = _empty(n, wp.vec2, device)
+    st.inv_sigma = _empty(n, wp.vec2, device)
     st.depth = _empty(n, float, device)
     st.opacity = _empty(n, float, device)
     st.tile_rect = _empty(n, wp.vec4i, device)
@@ -217,7 +217,7 @@ def raster_forward(
             project_gaussians, dim=n,
             inputs=[means, log_radii, opacity_logits, w2c, K.fx, K.fy, K.cx, K.cy, K.width, K.height,
                     st.tiles_x, st.tiles_y, st.tile, settings.near, settings.min_alpha],
-            outputs=[st.xy, st.sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
+            outputs=[st.xy, st.inv_sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
             device=device, record_tape=False,
         )
         inclusive = _empty(n, wp.int32, device)
@@ -251,7 +251,7 @@ def raster_forward(
     st.out_last = _empty(p, wp.int32, device)
     wp.launch(
         fwd, dim=num_tiles * st.tile * st.tile,
-        inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, values,
+        inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.inv_sigma, st.depth, st.opacity, values,
                 K.width, K.height, st.tiles_x, settings.min_alpha, settings.alpha_max, settings.t_eps],
         outputs=[st.out_values, st.out_depth, st.out_depth_sq, st.out_transmittance, st.out_last],
         device=device, block_dim=st.tile * st.tile, record_tape=False,
@@ -297,7 +297,7 @@ def raster_backward(
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
         bwd, dim=num_tiles * st.tile * st.tile,
-        inputs=[st.tile_start, st.sorted_ids, st.xy, st.sigma, st.depth, st.opacity, st.values,
+        inputs=[st.tile_start, st.sorted_ids, st.xy, st.inv_sigma, st.depth, st.opacity, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
                 int(want_appearance), st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
