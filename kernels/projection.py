@@ -1,7 +1,8 @@
 """Projection of isotropic 3D Gaussians to screen space, and its backward pass.
 
 Paper: mu2D = K (E mu) / d, r2D = f r / d with d = (E mu)_z. With fx != fy the screen-space
-Gaussian is axis aligned with standard deviations (fx r / d, fy r / d).
+Gaussian is axis aligned with standard deviations (fx r / d, fy r / d), each widened to
+sqrt(s^2 + dilation) when RenderSettings.screen_dilation is set (3DGS's screen-space low-pass).
 """
 import warp as wp
 
@@ -26,6 +27,7 @@ def project_gaussians(
     tile_size: int,
     near: float,
     min_alpha: float,
+    dilation: float,  # px^2 added to the screen-space variances
     # outputs
     xy: wp.array(dtype=wp.vec2),  # [N] screen-space centre (pixel units, pixel centres at integers)
     inv_sigma: wp.array(dtype=wp.vec2),  # [N] 1 / screen-space std (x, y)
@@ -52,8 +54,8 @@ def project_gaussians(
     inv_z = 1.0 / z
     u = fx * p[0] * inv_z + cx
     v = fy * p[1] * inv_z + cy
-    sx = fx * r * inv_z
-    sy = fy * r * inv_z
+    sx = wp.sqrt((fx * r * inv_z) * (fx * r * inv_z) + dilation)
+    sy = wp.sqrt((fy * r * inv_z) * (fy * r * inv_z) + dilation)
     xy[i] = wp.vec2(u, v)
     inv_sigma[i] = wp.vec2(1.0 / sx, 1.0 / sy)
     # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.
@@ -83,6 +85,7 @@ def project_gaussians_backward(
     w2c: wp.array(dtype=wp.mat44),  # [1]
     fx: float,
     fy: float,
+    dilation: float,
     grad_xy: wp.array(dtype=wp.vec2),  # [N]
     grad_sigma: wp.array(dtype=wp.vec2),  # [N]
     grad_depth: wp.array(dtype=float),  # [N]
@@ -108,6 +111,11 @@ def project_gaussians_backward(
     r = wp.exp(log_radii[i])
     g_uv = grad_xy[i]
     g_s = grad_sigma[i]
+    if dilation != 0.0:
+        # sigma = sqrt(a^2 + dilation) with a = f r / z: d sigma / d a = a / sigma
+        ax = fx * r * inv_z
+        ay = fy * r * inv_z
+        g_s = wp.vec2(g_s[0] * ax / wp.sqrt(ax * ax + dilation), g_s[1] * ay / wp.sqrt(ay * ay + dilation))
     # u = fx x / z + cx, v = fy y / z + cy, sx = fx r / z, sy = fy r / z, depth = z
     gpx = g_uv[0] * fx * inv_z
     gpy = g_uv[1] * fy * inv_z

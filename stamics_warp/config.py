@@ -196,19 +196,24 @@ class RenderConfig:
     Attributes:
         tile_size: tile edge in pixels; null picks the device default (16 on CUDA, 4 on the
             CPU). On CUDA a tile must fill whole warps: 8, 16, 24 or 32.
+        screen_dilation: px^2 added to every screen-space variance (RenderSettings; 0.3 in
+            SplaTAM's rasterizer, 0 draws the Gaussians as they are).
     """
 
     tile_size: int | None = None
+    screen_dilation: float = 0.0
 
     def __post_init__(self):
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:
             raise ValueError(f"tile_size must be in [1, 32] or null, got {self.tile_size}")
+        if not self.screen_dilation >= 0.0:
+            raise ValueError(f"screen_dilation must be >= 0, got {self.screen_dilation}")
 
     def settings(self, check_inputs: bool = False):
         """The RenderSettings these describe (inputs unchecked by default: the loops check once)."""
         from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
 
-        return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size)
+        return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation)
 
 
 @dataclass

@@ -151,8 +151,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                 metrics.update(ate_rmse_cm=100 * res.rmse_m, ate_mean_cm=100 * res.mean_m,
                                ate_median_cm=100 * res.median_m, ate_max_cm=100 * res.max_m)
     cv2.imwrite(str(out / "trajectory.png"), trajectory_picture(est_c2w, gt))
-    render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, progress=progress,
-                                                  splatam_every=cfg.output.splatam_eval_every)
+    render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, cfg.render.settings(),
+                                                  progress=progress, splatam_every=cfg.output.splatam_eval_every)
     metrics.update(render_metrics)
     (out / "renders").mkdir(exist_ok=True)
     for i, pic in pictures[: cfg.output.image_frames]:

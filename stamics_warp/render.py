@@ -31,6 +31,9 @@ class RenderSettings:
         min_alpha: a Gaussian contributes to a pixel only where its alpha reaches this.
         alpha_max: alpha is clamped here so that transmittance stays invertible in the backward.
         t_eps: compositing stops before the Gaussian that would bring transmittance below this.
+        screen_dilation: added to each screen-space variance, px^2: sigma = sqrt((f r / z)^2 + it)
+            (3D Gaussian splatting's low-pass filter, 0.3 there and in SplaTAM's rasterizer,
+            ``eps2d`` in gsplat); 0 renders the Gaussians as they are.
         check_inputs: validate shapes, devices and finiteness (one host sync); the SLAM loop
             turns it off inside its optimisation loops after checking once.
         tile_size: tile edge in pixels; None picks 16 on CUDA (one thread block per tile) and 4
@@ -42,6 +45,7 @@ class RenderSettings:
     min_alpha: float = 1.0 / 255.0
     alpha_max: float = 0.99
     t_eps: float = 1e-4
+    screen_dilation: float = 0.0
     check_inputs: bool = True
     tile_size: int | None = None
 
@@ -216,7 +220,7 @@ def raster_forward(
         wp.launch(
             project_gaussians, dim=n,
             inputs=[means, log_radii, opacity_logits, w2c, K.fx, K.fy, K.cx, K.cy, K.width, K.height,
-                    st.tiles_x, st.tiles_y, st.tile, settings.near, settings.min_alpha],
+                    st.tiles_x, st.tiles_y, st.tile, settings.near, settings.min_alpha, settings.screen_dilation],
             outputs=[st.xy, st.inv_sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
             device=device, record_tape=False,
         )
@@ -306,7 +310,7 @@ def raster_backward(
     wp.launch(
         project_gaussians_backward, dim=n,
         inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,
-                g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
+                st.settings.screen_dilation, g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
         outputs=[out["means"], out["log_radii"], out["opacity_logits"], pose_partial],
         device=device, record_tape=False,
     )

@@ -37,8 +37,8 @@ def render_reference(
     z_safe = torch.where(visible, z, torch.ones_like(z))
     u = K.fx * p[:, 0] / z_safe + K.cx
     v = K.fy * p[:, 1] / z_safe + K.cy
-    sx = K.fx * r / z_safe
-    sy = K.fy * r / z_safe
+    sx = torch.sqrt((K.fx * r / z_safe) ** 2 + settings.screen_dilation)
+    sy = torch.sqrt((K.fy * r / z_safe) ** 2 + settings.screen_dilation)
     # Sort by depth, as the kernels do within each tile (ties are measure-zero in the tests).
     order = torch.argsort(torch.where(visible, z, torch.full_like(z, math.inf)))
     ys, xs = torch.meshgrid(torch.arange(K.height, dtype=dtype, device=means.device),

@@ -143,6 +143,22 @@ def test_gradients_match_reference_autograd(seed, tile):
         assert err <= 1e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
 
 
+@pytest.mark.parametrize("dilation", [0.3, 2.0])
+def test_screen_dilation_forward_and_gradients_match_reference(dilation):
+    """sigma = sqrt((f r / z)^2 + dilation): the kernels against the dense reference."""
+    settings = RenderSettings(min_alpha=1e-7, screen_dilation=dilation)
+    assert_forward_matches(random_scene(4), torch.eye(4), RenderSettings(screen_dilation=dilation))
+    params, loss = _params(4), _loss_fn(4, 2)
+    _, g_warp = _evaluate(render, params, loss, torch.float32, settings=settings)
+    _, g_ref = _evaluate(render_reference, params, loss, torch.float64, settings=settings)
+    _, g_plain = _evaluate(render_reference, params, loss, torch.float64)
+    assert (g_ref["log_radii"] - g_plain["log_radii"]).abs().max() > 1e-3  # the dilation matters here
+    for name in PARAMS:
+        scale = g_ref[name].abs().max().item() + 1e-12
+        err = (g_warp[name] - g_ref[name]).abs().max().item()
+        assert err <= 1e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_gradients_match_finite_differences(seed):
     """Warp backward against central differences of the Warp forward, for every input.
