@@ -1,10 +1,12 @@
-"""Training losses with fused Warp kernels: SSIM for the mapping loss.
+"""Training losses with fused Warp kernels: SSIM for the mapping loss, the tracking L1.
 
 ``fused_ssim(img, ref)`` equals ``stamics_warp.eval.image.ssim`` (same window, constants and
 valid-window definition; the metric stays the plain PyTorch reference the tests compare with)
 but runs as four Warp kernels with an explicit backward (kernels/ssim.py) instead of ten
 convolutions and some thirty element-wise operations, each with its autograd node: inside the
 mapping loop, which evaluates it once per iteration on full-resolution frames.
+``fused_tracking_loss`` equals ``stamics_warp.tracking.tracking_loss`` (the definition) in two
+launches instead of some thirty, which the tracking loop, bound by launches, feels.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import torch
 import warp as wp
 
 from stamics_warp.eval.image import SSIM_K1, SSIM_K2, gaussian_window
+from stamics_warp.kernels.losses import tracking_l1_backward, tracking_l1_forward
 from stamics_warp.kernels.ssim import ssim_backward_columns, ssim_backward_rows, ssim_map_and_partials, ssim_rows
 from stamics_warp.render import warp_device
 
@@ -93,3 +96,59 @@ def fused_ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: fl
     if not (sigma > 0 and max_val > 0):
         raise ValueError(f"sigma and max_val must be positive, got {sigma} and {max_val}")
     return _FusedSSIM.apply(img, ref, window, float(sigma), float(max_val))
+
+
+class _FusedTrackingL1(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, color, depth, silhouette, rgb, depth_obs, mask, w_depth: float, w_color: float, s_min: float):
+        p = depth.numel()
+        tensors = [t.detach().reshape(shape).contiguous() for t, shape in
+                   ((color, (p, 3)), (depth, (p,)), (silhouette, (p,)), (rgb, (p, 3)), (depth_obs, (p,)), (mask, (p,)))]
+        per_pixel = torch.empty(p, device=depth.device)
+        with wp.ScopedDevice(warp_device(depth.device)):
+            wp.launch(tracking_l1_forward, dim=p, inputs=[*(wp.from_torch(t) for t in tensors), w_depth, w_color, s_min],
+                      outputs=[wp.from_torch(per_pixel)])
+        ctx.save_for_backward(*tensors)
+        ctx.weights = (w_depth, w_color, s_min)
+        ctx.shapes = (color.shape, depth.shape)
+        return per_pixel.sum()
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        tensors = ctx.saved_tensors
+        p = tensors[1].numel()
+        dev = tensors[1].device
+        g_color, g_depth, g_sil = torch.empty(p, 3, device=dev), torch.empty(p, device=dev), torch.empty(p, device=dev)
+        with wp.ScopedDevice(warp_device(dev)):
+            wp.launch(tracking_l1_backward, dim=p,
+                      inputs=[*(wp.from_torch(t) for t in tensors), *ctx.weights,
+                              wp.from_torch(grad_out.reshape(1).float().contiguous())],
+                      outputs=[wp.from_torch(g_color), wp.from_torch(g_depth), wp.from_torch(g_sil)])
+        color_shape, depth_shape = ctx.shapes
+        return (g_color.reshape(color_shape), g_depth.reshape(depth_shape), g_sil.reshape(depth_shape),
+                None, None, None, None, None, None)
+
+
+def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,
+                        depth_obs: torch.Tensor, mask: torch.Tensor, depth_weight: float, color_weight: float,
+                        silhouette_floor: float = 1e-3) -> torch.Tensor:
+    """sum over ``mask`` of depth_weight |D / s - D_obs| + color_weight sum_c |C / s - C_obs|, with
+    s = max(silhouette, silhouette_floor); differentiable in colour, depth and silhouette.
+
+    Args:
+        color: [H, W, 3] rendered; depth, silhouette: [H, W] rendered (depth the raw sum).
+        rgb: [H, W, 3] observed; depth_obs: [H, W] observed; mask: [H, W] (bool or 0/1).
+    Returns:
+        0-dim tensor.
+    Raises:
+        ValueError: on mismatched shapes or devices.
+    """
+    h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
+    for name, t, shape in (("color", color, (h, w, 3)), ("depth", depth, (h, w)), ("silhouette", silhouette, (h, w)),
+                           ("rgb", rgb, (h, w, 3)), ("depth_obs", depth_obs, (h, w)), ("mask", mask, (h, w))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
+        if t.device != depth.device:
+            raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
+    return _FusedTrackingL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float(),
+                                  float(depth_weight), float(color_weight), float(silhouette_floor))

@@ -16,6 +16,7 @@ import torch
 from stamics_warp.camera import Intrinsics, pose_matrix, quat_to_rotmat, rigid_matrix, rotmat_to_quat
 from stamics_warp.config import PoseParametrization, TrackingConfig
 from stamics_warp.gaussians import GaussianMap
+from stamics_warp.losses import fused_tracking_loss
 from stamics_warp.render import IntersectionBudget, RenderSettings, render_map
 
 
@@ -46,17 +47,17 @@ def tracking_mask(out, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor
 
 def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig,
                   mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Summed L1 of depth and colour over ``mask`` (default: ``tracking_mask``).
+    """Summed L1 of depth and colour over ``mask`` (default: ``tracking_mask``):
+    sum_p w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|, s = max(silhouette, 1e-3).
 
     rgb [H, W, 3], depth [H, W]. Depth and colour are divided by the silhouette first: the raw
     sums are short by (1 - silhouette), a bias that pulls the pose wherever coverage is partial.
+    Fused Warp kernels (stamics_warp.losses): the tracking loop is bound by launches.
     """
     if mask is None:
         mask = tracking_mask(out, depth, cfg)
-    depth_err = (out.normalized_depth - depth).abs()
-    color_err = (out.color / out.silhouette.clamp_min(1e-3).unsqueeze(-1) - rgb).abs().sum(-1)
-    m = mask.to(depth_err.dtype)  # a product, not mask indexing: indexing syncs with the GPU
-    return ((cfg.depth_weight * depth_err + cfg.color_weight * color_err) * m).sum()
+    return fused_tracking_loss(out.color, out.depth, out.silhouette, rgb, depth, mask, cfg.depth_weight,
+                               cfg.color_weight)
 
 
 def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -62,3 +62,39 @@ def test_identical_images_score_one():
 def test_bad_input_raises_value_error(img, ref, message):
     with pytest.raises(ValueError, match=message):
         fused_ssim(img, ref)
+
+
+# ------------------------------------------------------------------------------ tracking loss
+@pytest.mark.parametrize("device", DEVICES)
+def test_fused_tracking_loss_matches_definition(device):
+    from stamics_warp.config import TrackingConfig
+    from stamics_warp.losses import fused_tracking_loss
+
+    g = torch.Generator().manual_seed(0)
+    h, w = 13, 17
+    color, depth = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    sil = torch.rand(h, w, generator=g)
+    sil[0, :4] = 1e-4  # below the floor: no silhouette gradient there
+    rgb, depth_obs = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    mask = torch.rand(h, w, generator=g) > 0.3
+    cfg = TrackingConfig(depth_weight=1.0, color_weight=0.7)
+    leaves = [t.to(device).requires_grad_(True) for t in (color, depth, sil)]
+    refs = [t.detach().clone().double().requires_grad_(True) for t in (color, depth, sil)]
+    fused = fused_tracking_loss(*leaves, rgb.to(device), depth_obs.to(device), mask.to(device), 1.0, 0.7)
+    s = refs[2].clamp_min(1e-3)  # the definition, in float64 autograd
+    m = mask.double()
+    expected = ((cfg.depth_weight * (refs[1] / s - depth_obs).abs()
+                 + cfg.color_weight * (refs[0] / s[..., None] - rgb).abs().sum(-1)) * m).sum()
+    (3.0 * fused).backward()
+    (3.0 * expected).backward()
+    assert abs(fused.item() - expected.item()) < 1e-4 * abs(expected.item())
+    for got, want in zip(leaves, refs):
+        assert torch.allclose(got.grad.double().cpu(), want.grad, rtol=1e-4, atol=1e-5 * want.grad.abs().max().item())
+
+
+def test_fused_tracking_loss_rejects_bad_shapes():
+    from stamics_warp.losses import fused_tracking_loss
+
+    z = torch.zeros(4, 5)
+    with pytest.raises(ValueError, match="color"):
+        fused_tracking_loss(torch.zeros(4, 5, 4), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
