@@ -15,6 +15,9 @@ tracking:
   early_stop_patience: 20
   # SplaTAM's threshold: 3.44 cm ATE RMSE against 3.61 at 0.9 (H100, tum_fr1_rpy, measured).
   silhouette_threshold: 0.99
+  # Twice SplaTAM's 0.5: colour carries fr1_rpy's fast rotations, where depth alone misleads;
+  # ATE RMSE 2.90 against 3.21 cm (H100, undistorted, measured; CPU 160x120: 2.67 against 2.76).
+  color_weight: 1.0
 mapping:
   iters: 30
   first_frame_iters: 300

@@ -94,12 +94,7 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
 
 def pose_matrix(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """4x4 pose from quaternion (w, x, y, z) [4] and translation [3] (differentiable)."""
-    return rigid_matrix(quat_to_rotmat(q), t)
-
-
-def rigid_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """4x4 [R | t] from a rotation [3, 3] and a translation [3] (differentiable)."""
-    top = torch.cat([R, t.reshape(3, 1)], dim=1)
+    top = torch.cat([quat_to_rotmat(q), t.reshape(3, 1)], dim=1)
     bottom = torch.zeros(1, 4, dtype=top.dtype, device=top.device)
     bottom[0, 3] = 1.0  # a fill on the device: torch.tensor(...) here was a host copy per iteration
     return torch.cat([top, bottom], dim=0)

@@ -76,13 +76,6 @@ class InitConfig:
     radius_scale: float = 1.0
 
 
-class PoseParametrization(str, enum.Enum):
-    """What tracking optimises besides the rotation quaternion."""
-
-    W2C_TRANSLATION = "w2c_translation"  # t of world-to-camera [R | t] (SplaTAM)
-    CAMERA_CENTRE = "camera_centre"  # c, with t = -R c: a rotation leaves the centre where it is
-
-
 @dataclass
 class TrackingConfig:
     """Camera tracking with the map fixed.
@@ -99,8 +92,6 @@ class TrackingConfig:
         early_stop_patience: stop when the loss has not improved for this many iterations
             (0 disables early stopping).
         early_stop_rel: an improvement below this fraction of the loss does not count.
-        parametrization: w2c_translation (SplaTAM) or camera_centre; lr_translation applies to
-            whichever it is.
         check_every: iterations between reads of the losses on the host, where early stopping is
             decided; results do not depend on it (the iterations run past the stopping point are
             discarded), speed does: each read waits for the GPU.
@@ -119,7 +110,6 @@ class TrackingConfig:
     early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
     check_every: int = 5
-    parametrization: PoseParametrization = PoseParametrization.W2C_TRANSLATION
     use_gt_pose: bool = False
     constant_velocity: bool = True
     max_step_m: float = 0.5

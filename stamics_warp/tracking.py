@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-from stamics_warp.camera import Intrinsics, pose_matrix, quat_to_rotmat, rigid_matrix, rotmat_to_quat
-from stamics_warp.config import PoseParametrization, TrackingConfig
+from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
+from stamics_warp.config import TrackingConfig
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.losses import fused_tracking_loss
 from stamics_warp.render import IntersectionBudget, RenderSettings, render_map
@@ -64,13 +64,6 @@ def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(quaternion w, x, y, z [4], translation [3]) of a [4, 4] pose."""
     q = torch.tensor(rotmat_to_quat(w2c[:3, :3].detach().cpu().double().numpy()), dtype=torch.float32)
     return q.to(w2c.device), w2c[:3, 3].detach().clone().float()
-
-
-def pose_from_centre(q: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """[4, 4] world-to-camera [R | -R c] from a quaternion (w, x, y, z) [4] and the camera centre
-    c [3] (differentiable)."""
-    R = quat_to_rotmat(q)
-    return rigid_matrix(R, -(R @ centre))
 
 
 def constant_velocity(prev: torch.Tensor, prev2: torch.Tensor) -> torch.Tensor:
@@ -135,9 +128,6 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     # a read per iteration waited for the GPU each time. Iterations past the stopping point
     # are discarded, so the result is that of checking every iteration.
     q0, t0 = quat_trans_from_w2c(init_w2c)
-    centre = cfg.parametrization is PoseParametrization.CAMERA_CENTRE
-    if centre:
-        t0 = -(init_w2c[:3, :3].detach().T.float() @ t0)  # camera centre c = -R^T t
     q = q0.clone().requires_grad_(True)
     t = t0.clone().requires_grad_(True)
     opt = torch.optim.Adam([{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}], eps=1e-15,
@@ -147,7 +137,7 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     mask = None
     stop = None
     for it in range(1, cfg.iters + 1):
-        w2c = pose_from_centre(q / q.norm(), t) if centre else pose_matrix(q / q.norm(), t)
+        w2c = pose_matrix(q / q.norm(), t)
         out = render_map(frozen, w2c, intrinsics, settings, budget)
         if mask is None:
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the

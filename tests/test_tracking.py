@@ -9,7 +9,7 @@ import torch
 
 from stamics_warp import mapping
 from stamics_warp.camera import Intrinsics, pose_matrix
-from stamics_warp.config import ConfigError, MappingConfig, PoseParametrization, TrackingConfig, load_config
+from stamics_warp.config import ConfigError, MappingConfig, TrackingConfig, load_config
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.mapping import _optimise_map, map_frames
@@ -109,14 +109,3 @@ def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom)
     if headroom is not None:
         assert overflows[0] and not overflows[-1]  # an overflow, then a redo that fitted
 
-
-def test_camera_centre_parametrization_tracks_as_well():
-    gmap = wall_map()
-    gt = small_motion(0.03, 0.02)
-    rgb, depth = observe(gmap, gt)
-    cfg = TrackingConfig(iters=150, lr_rotation=2e-3, lr_translation=2e-3, early_stop_patience=10,
-                         parametrization=PoseParametrization.CAMERA_CENTRE)
-    res = track_frame(gmap, rgb, depth, K, torch.eye(4), cfg, SETTINGS)
-    centre = torch.linalg.inv(res.w2c)[:3, 3]
-    assert float((centre - torch.linalg.inv(gt)[:3, 3]).norm()) < 0.3 * float(torch.linalg.inv(gt)[:3, 3].norm())
-    assert res.loss < 0.2 * res.initial_loss
