@@ -150,5 +150,8 @@ def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: to
             raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
         if t.device != depth.device:
             raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
+    for name, t in (("color", color), ("depth", depth), ("silhouette", silhouette)):
+        if t.dtype != torch.float32:
+            raise ValueError(f"{name} must be float32 (a render's output), got {t.dtype}")
     return _FusedTrackingL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float(),
                                   float(depth_weight), float(color_weight), float(silhouette_floor))

@@ -98,3 +98,5 @@ def test_fused_tracking_loss_rejects_bad_shapes():
     z = torch.zeros(4, 5)
     with pytest.raises(ValueError, match="color"):
         fused_tracking_loss(torch.zeros(4, 5, 4), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
+    with pytest.raises(ValueError, match="float32"):
+        fused_tracking_loss(torch.zeros(4, 5, 3).double(), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
