@@ -39,7 +39,7 @@ def emit_tile_keys(
     k = inclusive[i] - n
     for ty in range(rect[1], rect[3]):
         for tx in range(rect[0], rect[2]):
-            if k < capacity:
+            if k >= 0 and k < capacity:
                 tile = wp.int64(ty * tiles_x + tx)
                 keys[k] = (tile << wp.int64(32)) | dq
                 values[k] = i

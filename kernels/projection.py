@@ -48,7 +48,7 @@ def project_gaussians(
     tile_rect[i] = wp.vec4i(0, 0, 0, 0)
     xy[i] = wp.vec2(0.0, 0.0)
     inv_sigma[i] = wp.vec2(0.0, 0.0)
-    if z < near or o <= min_alpha:
+    if not (z >= near) or not (o > min_alpha):  # written so that NaN is culled too
         return
     r = wp.exp(log_radii[i])
     inv_z = 1.0 / z
@@ -56,6 +56,8 @@ def project_gaussians(
     v = fy * p[1] * inv_z + cy
     sx = wp.sqrt((fx * r * inv_z) * (fx * r * inv_z) + dilation)
     sy = wp.sqrt((fy * r * inv_z) * (fy * r * inv_z) + dilation)
+    if not (wp.isfinite(u) and wp.isfinite(v) and wp.isfinite(sx) and wp.isfinite(sy) and sx > 0.0 and sy > 0.0):
+        return  # a non-finite pose or Gaussian (a diverging optimisation): culled, never binned
     xy[i] = wp.vec2(u, v)
     inv_sigma[i] = wp.vec2(1.0 / sx, 1.0 / sy)
     # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.

@@ -228,6 +228,9 @@ def raster_forward(
         wp.utils.array_scan(st.tile_count, inclusive, inclusive=True)
         if budget is None or budget._calibrating:
             capacity = int(inclusive[n - 1 : n].numpy()[0])  # the host sync a budget saves
+            if capacity < 0:  # int32 overflow of the running count
+                raise ValueError(f"{n:,} Gaussians overlap more than 2^31 screen tiles together: the map has "
+                                 "diverged (huge radii) or the camera sits inside it")
             if budget is not None:
                 budget._calibrate(capacity, device)
         else:

@@ -390,3 +390,16 @@ def test_budget_overflow_is_detected_and_grown(device):
 def test_budget_rejects_headroom_below_one():
     with pytest.raises(ValueError, match="headroom"):
         IntersectionBudget(headroom=0.5)
+
+
+def test_non_finite_gaussians_are_culled_not_binned():
+    """A NaN mean or radius (a diverging optimisation) must not corrupt the binning: the
+    Gaussian is culled and the others render as without it."""
+    s = random_scene(13, n=30)
+    settings = RenderSettings(check_inputs=False)  # the loops skip the finiteness check
+    clean = render(**{k: v[1:] for k, v in s.items()}, w2c=torch.eye(4), intrinsics=K, settings=settings)
+    for field, value in (("means", float("nan")), ("log_radii", float("nan")), ("log_radii", float("inf"))):
+        bad = {k: v.clone() for k, v in s.items()}
+        bad[field][0] = value
+        out = render(**bad, w2c=torch.eye(4), intrinsics=K, settings=settings)
+        assert torch.allclose(out.color, clean.color, atol=1e-6), field
