@@ -5,8 +5,9 @@ valid-window definition; the metric stays the plain PyTorch reference the tests 
 but runs as four Warp kernels with an explicit backward (kernels/ssim.py) instead of ten
 convolutions and some thirty element-wise operations, each with its autograd node: inside the
 mapping loop, which evaluates it once per iteration on full-resolution frames.
-``fused_tracking_loss`` equals ``stamics_warp.tracking.tracking_loss`` (the definition) in two
-launches instead of some thirty, which the tracking loop, bound by launches, feels.
+``fused_tracking_loss`` is the tracking L1 (defined in ``stamics_warp.tracking.tracking_loss``)
+in two launches instead of some thirty: the tracking loop spent about 1.5 ms of its 7.5 ms
+iteration on host time between launches (room0, H100; the gain itself is not measured yet).
 """
 from __future__ import annotations
 
