@@ -52,7 +52,7 @@ def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConf
 
     rgb [H, W, 3], depth [H, W]. Depth and colour are divided by the silhouette first: the raw
     sums are short by (1 - silhouette), a bias that pulls the pose wherever coverage is partial.
-    Fused Warp kernels (stamics_warp.losses): the tracking loop is bound by launches.
+    Computed by fused Warp kernels (stamics_warp.losses): fewer launches per tracking iteration.
     """
     if mask is None:
         mask = tracking_mask(out, depth, cfg)
