@@ -194,10 +194,7 @@ class RenderConfig:
     screen_dilation: float = 0.0
 
     def __post_init__(self):
-        if self.tile_size is not None and not 1 <= self.tile_size <= 32:
-            raise ValueError(f"tile_size must be in [1, 32] or null, got {self.tile_size}")
-        if not self.screen_dilation >= 0.0:
-            raise ValueError(f"screen_dilation must be >= 0, got {self.screen_dilation}")
+        self.settings()  # RenderSettings checks the values
 
     def settings(self, check_inputs: bool = False):
         """The RenderSettings these describe (inputs unchecked by default: the loops check once)."""

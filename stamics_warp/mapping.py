@@ -15,7 +15,7 @@ from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_ssim
-from stamics_warp.render import IntersectionBudget, RenderSettings, render, render_map
+from stamics_warp.render import RenderSettings, render, render_map, run_with_budget
 
 
 def gaussians_from_pixels(
@@ -113,16 +113,13 @@ def map_frames(
     """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
     ``iters`` iterations (default ``cfg.iters``)."""
     iters = cfg.iters if iters is None else iters
-    budget = IntersectionBudget(headroom=1.5)  # keyframes seen from elsewhere meet more tiles
     rng_state = generator.get_state()
-    for _ in range(3):
-        budget.begin()
-        params, loss = _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget)
-        if budget.end():
-            break
-        generator.set_state(rng_state)  # redo the same draws with room for every intersection
-    else:
-        params, loss = _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, None)
+
+    def series(budget):
+        generator.set_state(rng_state)  # a rerun after an overflow draws the same keyframes
+        return _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget)
+
+    params, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
     for name in PARAM_NAMES:
         setattr(gmap, name, params[name].detach())
     return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs

@@ -9,7 +9,9 @@ run the same explicit backward kernels.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import warp as wp
@@ -49,10 +51,14 @@ class RenderSettings:
     check_inputs: bool = True
     tile_size: int | None = None
 
+    def __post_init__(self):
+        if self.tile_size is not None and not 1 <= self.tile_size <= 32:
+            raise ValueError(f"RenderSettings.tile_size must be in [1, 32] or None, got {self.tile_size}")
+        if not self.screen_dilation >= 0.0:
+            raise ValueError(f"RenderSettings.screen_dilation must be >= 0, got {self.screen_dilation}")
+
     def tile_for(self, device: str) -> int:
         if self.tile_size is not None:
-            if self.tile_size < 1 or self.tile_size > 32:
-                raise ValueError(f"RenderSettings.tile_size must be in [1, 32], got {self.tile_size}")
             if device.startswith("cuda") and (self.tile_size * self.tile_size) % 32 != 0:
                 # the backward's warp collectives need every 32-thread warp of a block full
                 raise ValueError(f"RenderSettings.tile_size on CUDA must fill whole warps (tile_size^2 a multiple "
@@ -95,6 +101,9 @@ class RenderOutput:
         sil = self.silhouette.detach().clamp_min(1e-6)
         mean = self.depth.detach() / sil
         return (self.depth_sq / sil - mean * mean).clamp_min(0.0)
+
+
+T = TypeVar("T")
 
 
 def warp_device(device: torch.device) -> str:
@@ -174,6 +183,22 @@ class IntersectionBudget:
         if self._peak is None or str(self._peak.device) != device:
             self._peak = wp.zeros(1, dtype=wp.int32, device=device)
         self._calibrating = False
+
+
+def run_with_budget(series: Callable[[IntersectionBudget | None], T], headroom: float = 1.25, attempts: int = 3) -> T:
+    """Run ``series(budget)`` (a loop of renders given ``budget``) until every render fitted.
+
+    Each overflow grows the budget and reruns the series; after ``attempts`` overflows the
+    series runs once more with exactly sized renders (``series(None)``), which always fit. The
+    series must start from the same state each time (the tracker and mapper rebuild theirs).
+    """
+    budget = IntersectionBudget(headroom)
+    for _ in range(attempts):
+        budget.begin()
+        result = series(budget)
+        if budget.end():
+            return result
+    return series(None)
 
 
 def _zeros(shape, dtype, device):

@@ -17,7 +17,7 @@ from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.losses import fused_tracking_loss
-from stamics_warp.render import IntersectionBudget, RenderSettings, render_map
+from stamics_warp.render import RenderSettings, render_map, run_with_budget
 
 
 @dataclass
@@ -113,14 +113,7 @@ def track_frame(
     """
     frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
                          instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
-    budget = IntersectionBudget()
-    for _ in range(3):
-        budget.begin()
-        result = _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget)
-        if budget.end():
-            return result
-    # The pose moved further than the headroom allows three times over: exact sizing always fits.
-    return _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, None)
+    return run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget))
 
 
 def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget) -> TrackingResult:
@@ -148,14 +141,14 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
         losses[it - 1] = loss.detach()
         poses[it - 1] = w2c.detach()
         if it % cfg.check_every == 0 or it == cfg.iters:
-            stop = early_stop(losses[:it].tolist(), cfg)
+            history = losses[:it].tolist()
+            stop = early_stop(history, cfg)
             if stop is not None:
                 break
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     iterations, best_it = stop
-    history = losses[:iterations].tolist()
     if best_it == 0:
         return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations)
     return TrackingResult(w2c=poses[best_it - 1].clone(), loss=history[best_it - 1], initial_loss=history[0],

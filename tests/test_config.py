@@ -84,3 +84,10 @@ def test_round_trip_through_dict():
     from stamics_warp.config import build_dataclass
 
     assert config_to_dict(build_dataclass(SLAMConfig, path_cfg)) == config_to_dict(cfg)
+
+
+def test_bad_render_settings_are_config_errors():
+    with pytest.raises(ConfigError, match="tile_size"):
+        load_config("default", ["render.tile_size=0"])
+    with pytest.raises(ConfigError, match="screen_dilation"):
+        load_config("default", ["render.screen_dilation=-0.1"])

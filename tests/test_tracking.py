@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from stamics_warp import mapping
+from stamics_warp import render as render_module
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.config import ConfigError, MappingConfig, TrackingConfig, load_config
 from stamics_warp.gaussians import GaussianMap
@@ -85,7 +85,7 @@ def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom)
     one overflow, and the mapping is redone), the map equals that of exactly sized renders."""
     overflows = []
     if headroom is not None:
-        class TightBudget(mapping.IntersectionBudget):
+        class TightBudget(render_module.IntersectionBudget):
             def __init__(self, headroom=1.0):
                 super().__init__(1.0)
 
@@ -94,7 +94,7 @@ def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom)
                 overflows.append(not ok)
                 return ok
 
-        monkeypatch.setattr(mapping, "IntersectionBudget", TightBudget)
+        monkeypatch.setattr(render_module, "IntersectionBudget", TightBudget)  # what run_with_budget builds
     gmap = wall_map(1)
     views = [small_motion(0.5, 0.3), torch.eye(4), small_motion(0.1, 0.05), small_motion(-0.15, -0.08)]
     frames = [Keyframe(i, w, *observe(wall_map(2), w)) for i, w in enumerate(views)]
