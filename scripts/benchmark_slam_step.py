@@ -36,13 +36,11 @@ def main() -> None:
 
     from stamics_warp.camera import pose_matrix
     from stamics_warp.config import load_config
-    from stamics_warp.mapping import initial_map, mapping_loss
     from stamics_warp.keyframes import Keyframe
-    from stamics_warp.mapping import map_frames
+    from stamics_warp.mapping import initial_map, map_frames, mapping_loss
     from stamics_warp.render import IntersectionBudget, render
-    from stamics_warp.tracking import track_frame
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
-    from stamics_warp.tracking import quat_trans_from_w2c, tracking_loss, tracking_mask
+    from stamics_warp.tracking import quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask
 
     cfg = load_config(args.cfg, [f"device={args.device}", *args.set])
     device = choose_device(cfg.device)
