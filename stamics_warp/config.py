@@ -95,6 +95,14 @@ class TrackingConfig:
         check_every: iterations between reads of the losses on the host, where early stopping is
             decided; results do not depend on it (the iterations run past the stopping point are
             discarded), speed does: each read waits for the GPU.
+        coarse_iters: largest number of iterations of a coarse stage run before the full-resolution
+            one, on the frame downsampled by ``coarse_factor`` (0: no coarse stage). Its wider
+            basin of convergence is for fast motion, where the initial pose is far off.
+        coarse_factor: downsampling factor of the coarse stage (area average of colour; depth
+            averaged over blocks whose pixels all have depth).
+        coarse_dilation: screen-space variance (coarse pixels^2) added to every Gaussian in the
+            coarse stage: the observed image is an average over factor x factor pixels, and
+            Gaussians narrower than a coarse pixel would otherwise fall between pixel centres.
         use_gt_pose: skip tracking and use ground truth (mapping-only runs).
         constant_velocity: initialise from the last two poses.
         max_step_m: a tracked camera moving further than this in one frame counts as diverged.
@@ -110,6 +118,9 @@ class TrackingConfig:
     early_stop_patience: int = 20
     early_stop_rel: float = 1e-4
     check_every: int = 5
+    coarse_iters: int = 0
+    coarse_factor: int = 2
+    coarse_dilation: float = 0.25
     use_gt_pose: bool = False
     constant_velocity: bool = True
     max_step_m: float = 0.5
@@ -119,6 +130,12 @@ class TrackingConfig:
             raise ValueError(f"iters must be >= 1, got {self.iters}")
         if self.check_every < 1:
             raise ValueError(f"check_every must be >= 1, got {self.check_every}")
+        if self.coarse_iters < 0:
+            raise ValueError(f"coarse_iters must be >= 0, got {self.coarse_iters}")
+        if self.coarse_factor < 2:
+            raise ValueError(f"coarse_factor must be >= 2, got {self.coarse_factor}")
+        if not self.coarse_dilation >= 0:
+            raise ValueError(f"coarse_dilation must be >= 0, got {self.coarse_dilation}")
 
 
 @dataclass

@@ -5,9 +5,12 @@ a threshold of w_d |D - D_obs| + w_c |C - C_obs|, depth outliers (error above k 
 excluded; the pixel set is fixed at the initial pose, and D and C are divided by the silhouette.
 The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the lowest-loss
 pose over the iterations is kept, and iterations stop once the loss stops improving.
+With ``coarse_iters`` > 0 a stage on the frame downsampled by ``coarse_factor`` runs first and
+hands its best pose to the full-resolution stage (coarse to fine, for fast motion).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -66,6 +69,33 @@ def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return q.to(w2c.device), w2c[:3, 3].detach().clone().float()
 
 
+def downsample_frame(rgb: torch.Tensor, depth: torch.Tensor, intrinsics: Intrinsics, factor: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, Intrinsics]:
+    """The frame at 1/``factor`` resolution, for the coarse tracking stage.
+
+    Colour is the mean of each factor x factor block; depth is the mean of a block only where
+    every pixel of it has depth (0 elsewhere: a block across an edge or a hole would average
+    surfaces that do not exist). The last rows and columns that fill no whole block are dropped.
+    Args:
+        rgb: [H, W, 3]; depth: [H, W] (0 = none); intrinsics: of the full-resolution frame.
+    Returns:
+        rgb [H // factor, W // factor, 3], depth [H // factor, W // factor], their intrinsics.
+    """
+    if factor < 1:
+        raise ValueError(f"downsample factor must be >= 1, got {factor}")
+    h, w = depth.shape[0] // factor, depth.shape[1] // factor
+    if h < 1 or w < 1:
+        raise ValueError(f"a {depth.shape[1]}x{depth.shape[0]} frame is too small to downsample by {factor}")
+    blocks = rgb[: h * factor, : w * factor].reshape(h, factor, w, factor, 3)
+    small_rgb = blocks.mean(dim=(1, 3))  # [h, w, 3]
+    dblocks = depth[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    complete = (dblocks > 0).all(dim=3).all(dim=1)  # [h, w]
+    small_depth = torch.where(complete, dblocks.mean(dim=(1, 3)), torch.zeros((), device=depth.device))
+    K = intrinsics
+    small_K = Intrinsics(K.fx / factor, K.fy / factor, (K.cx + 0.5) / factor - 0.5, (K.cy + 0.5) / factor - 0.5, w, h)
+    return small_rgb.contiguous(), small_depth.contiguous(), small_K
+
+
 def constant_velocity(prev: torch.Tensor, prev2: torch.Tensor) -> torch.Tensor:
     """Predicted w2c from the two previous ones: same relative motion again."""
     delta = prev @ torch.linalg.inv(prev2)
@@ -109,11 +139,25 @@ def track_frame(
         rgb: [H, W, 3] observed colour; depth: [H, W] observed depth (0 = none).
         intrinsics: the camera; init_w2c: [4, 4] initial pose.
     Returns:
-        TrackingResult with the best pose.
+        TrackingResult with the best pose (``iterations`` counts both stages; ``initial_loss`` is
+        the first stage's).
     """
     frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
                          instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
-    return run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget))
+    coarse = None
+    if cfg.coarse_iters > 0:
+        small_rgb, small_depth, small_K = downsample_frame(rgb, depth, intrinsics, cfg.coarse_factor)
+        coarse_cfg = dataclasses.replace(cfg, iters=cfg.coarse_iters)
+        coarse_settings = dataclasses.replace(settings, screen_dilation=settings.screen_dilation + cfg.coarse_dilation)
+        coarse = run_with_budget(lambda budget: _optimise_pose(frozen, small_rgb, small_depth, small_K, init_w2c, coarse_cfg,
+                                                               coarse_settings, budget))
+        if math.isfinite(coarse.loss):
+            init_w2c = coarse.w2c
+    fine = run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget))
+    if coarse is None:
+        return fine
+    return TrackingResult(w2c=fine.w2c, loss=fine.loss, initial_loss=coarse.initial_loss,
+                          iterations=coarse.iterations + fine.iterations)
 
 
 def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget) -> TrackingResult:

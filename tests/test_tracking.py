@@ -14,7 +14,7 @@ from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.mapping import _optimise_map, map_frames
 from stamics_warp.render import RenderSettings, render_map
-from stamics_warp.tracking import early_stop, track_frame
+from stamics_warp.tracking import downsample_frame, early_stop, track_frame
 
 K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
 SETTINGS = RenderSettings(check_inputs=False)
@@ -72,10 +72,49 @@ def test_tracking_result_does_not_depend_on_how_often_losses_are_read():
     assert lagged.loss == every.loss and lagged.initial_loss == every.initial_loss
     assert torch.equal(lagged.w2c, every.w2c)
     # and the tracker did its job: closer to the true pose than it started
-    def centre_error(w2c):
-        return float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(gt)[:3, 3]).norm())
+    assert centre_error(every.w2c, gt) < 0.3 * centre_error(init, gt)
 
-    assert centre_error(every.w2c) < 0.3 * centre_error(init)
+
+def centre_error(w2c: torch.Tensor, gt: torch.Tensor) -> float:
+    return float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(gt)[:3, 3]).norm())
+
+
+def test_downsample_frame_blocks_and_intrinsics():
+    rgb = torch.rand(7, 9, 3)
+    depth = torch.rand(7, 9) + 1.0
+    depth[0, 1] = 0.0  # one hole: its block loses its depth, the others keep theirs
+    small_rgb, small_depth, small_K = downsample_frame(rgb, depth, K, 2)
+    assert small_rgb.shape == (3, 4, 3) and small_depth.shape == (3, 4)
+    assert torch.allclose(small_rgb[1, 2], rgb[2:4, 4:6].mean(dim=(0, 1)))
+    assert small_depth[0, 0] == 0 and torch.allclose(small_depth[1, 2], depth[2:4, 4:6].mean())
+    assert (small_depth[1:] > 0).all()
+    # a point seen at pixel centre (u, v) at full resolution lands at ((u + 0.5) / 2 - 0.5, ...)
+    X = torch.tensor([0.3, -0.2, 2.0])
+    u, v = K.fx * X[0] / X[2] + K.cx, K.fy * X[1] / X[2] + K.cy
+    us, vs = small_K.fx * X[0] / X[2] + small_K.cx, small_K.fy * X[1] / X[2] + small_K.cy
+    assert torch.allclose(torch.stack([us, vs]), torch.stack([(u + 0.5) / 2 - 0.5, (v + 0.5) / 2 - 0.5]))
+    with pytest.raises(ValueError, match="too small"):
+        downsample_frame(rgb[:1], depth[:1], K, 2)
+
+
+def test_coarse_stage_recovers_a_large_motion():
+    """A motion where full-resolution tracking from the identity stalls (0.043 of 0.12 m left
+    after 80 iterations): 40 coarse + 40 full-resolution iterations get within 0.005 m."""
+    gmap = wall_map()
+    gt = small_motion(0.12, 0.06)
+    rgb, depth = observe(gmap, gt)
+    base = {"lr_rotation": 2e-3, "lr_translation": 4e-3, "early_stop_patience": 10}
+    fine_only = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(iters=80, **base), SETTINGS)
+    both = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(iters=40, coarse_iters=40, **base), SETTINGS)
+    assert both.iterations > 40  # the coarse stage's iterations count
+    assert centre_error(both.w2c, gt) < 0.05 * centre_error(torch.eye(4), gt)
+    assert centre_error(both.w2c, gt) < 0.3 * centre_error(fine_only.w2c, gt)
+
+
+def test_coarse_settings_are_validated():
+    for key, value in (("coarse_iters", -1), ("coarse_factor", 1), ("coarse_dilation", -0.1)):
+        with pytest.raises(ConfigError, match=key):
+            load_config("default", [f"tracking.{key}={value}"])
 
 
 # ------------------------------------------------------------------------------ mapping
