@@ -159,7 +159,10 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
         cv2.imwrite(str(out / "renders" / f"frame{i:06d}.png"), pic)
     if stats:
         frame_s = [s["frame_s"] for s in stats]
+        # frame 0 maps for first_frame_iters and pays for CUDA/Warp start-up: reported apart
         metrics.update(seconds_per_frame=float(np.mean(frame_s)),
+                       first_frame_seconds=float(frame_s[0]),
+                       seconds_per_frame_after_first=float(np.mean(frame_s[1:])) if len(frame_s) > 1 else float(frame_s[0]),
                        tracking_seconds_per_frame=float(np.mean([s["tracking_s"] for s in stats])),
                        tracking_iters_mean=float(np.mean([s["tracking_iters"] for s in stats[1:]])) if len(stats) > 1 else 0.0)
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]

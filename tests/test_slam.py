@@ -60,7 +60,10 @@ def test_outputs_written(full_run):
         assert (out / name).is_file(), name
     assert list((out / "renders").glob("*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
-    assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame"} <= set(metrics)
+    assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame",
+            "first_frame_seconds", "seconds_per_frame_after_first"} <= set(metrics)
+    assert metrics["seconds_per_frame"] == pytest.approx(
+        (metrics["first_frame_seconds"] + (FRAMES - 1) * metrics["seconds_per_frame_after_first"]) / FRAMES)
     ts, est = read_tum(out / "traj_est.txt")
     assert est.shape == (FRAMES, 4, 4)
     np.testing.assert_allclose(est, full_run.est_c2w, atol=1e-5)
