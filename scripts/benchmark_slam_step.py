@@ -103,7 +103,7 @@ def main() -> None:
     mask: list = []
 
     def track_render(budget=None):
-        return render(*frozen.values(), pose_matrix(q / q.norm(), t), K, settings, budget)
+        return render(*frozen.values(), pose_matrix(q, t), K, settings, budget)
 
     def track_loss(out):
         if not mask:

@@ -5,6 +5,7 @@ poses are 4x4 matrices, ``c2w`` camera-to-world and ``w2c`` world-to-camera.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -92,12 +93,31 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+@functools.lru_cache(maxsize=None)
+def _pose_constants(device: str, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(I [3, 3], Levi-Civita symbol [9, 3], the homogeneous unit [4, 4]) on ``device``."""
+    eps = torch.zeros(3, 3, 3, dtype=dtype)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        eps[i, j, k], eps[j, i, k] = 1.0, -1.0
+    unit = torch.zeros(4, 4, dtype=dtype)
+    unit[3, 3] = 1.0
+    return torch.eye(3, dtype=dtype).to(device), eps.reshape(9, 3).to(device), unit.to(device)
+
+
 def pose_matrix(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """4x4 pose from quaternion (w, x, y, z) [4] and translation [3] (differentiable)."""
-    top = torch.cat([quat_to_rotmat(q), t.reshape(3, 1)], dim=1)
-    bottom = torch.zeros(1, 4, dtype=top.dtype, device=top.device)
-    bottom[0, 3] = 1.0  # a fill on the device: torch.tensor(...) here was a host copy per iteration
-    return torch.cat([top, bottom], dim=0)
+    """4x4 pose from quaternion (w, x, y, z) [4] (normalised here) and translation [3], differentiable.
+
+    R = ((w^2 - v.v) I + 2 v v^T + 2 w [v]x) / (q.q), v = (x, y, z): a dozen tensor operations
+    where ``quat_to_rotmat``'s element-wise form takes some forty. Tracking builds this once per
+    iteration, and on the GPU each operation and its backward is a launch paid in host time.
+    """
+    if q.shape != (4,) or t.shape not in ((3,), (3, 1)):
+        raise ValueError(f"pose_matrix expects q [4] and t [3], got {tuple(q.shape)} and {tuple(t.shape)}")
+    eye, levi_civita, unit = _pose_constants(str(q.device), q.dtype)
+    w, v = q[0], q[1:]
+    skew = -(levi_civita @ v).reshape(3, 3)  # [v]x
+    R = ((w * w - v.dot(v)) * eye + 2.0 * torch.outer(v, v) + (2.0 * w) * skew) / q.dot(q)
+    return torch.nn.functional.pad(torch.cat([R, t.reshape(3, 1).to(R.dtype)], dim=1), (0, 0, 0, 1)) + unit
 
 
 def validate_pose(pose, name: str = "pose") -> None:

@@ -523,7 +523,9 @@ def render(
     values = torch.cat([colors, features], dim=1) if features.shape[1] else colors
     img, depth, alpha, depth_sq = RasterizeFunction.apply(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
                                                          budget)
-    return RenderOutput(color=img[..., :3], depth=depth, silhouette=alpha, features=img[..., 3:], depth_sq=depth_sq)
+    # without features the image is the colour: a slice of it would cost a zero fill and a copy in the backward
+    color = img if values is colors else img[..., :3]
+    return RenderOutput(color=color, depth=depth, silhouette=alpha, features=img[..., 3:], depth_sq=depth_sq)
 
 
 def render_map(gmap, w2c: torch.Tensor, intrinsics: Intrinsics, settings: RenderSettings = RenderSettings(),

@@ -174,13 +174,13 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     mask = None
     stop = None
     for it in range(1, cfg.iters + 1):
-        w2c = pose_matrix(q / q.norm(), t)
+        w2c = pose_matrix(q, t)  # normalises q itself
         out = render_map(frozen, w2c, intrinsics, settings, budget)
         if mask is None:
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
-            mask = tracking_mask(out, depth, cfg)
+            mask = tracking_mask(out, depth, cfg).float()  # converted once, not by every loss call
         loss = tracking_loss(out, rgb, depth, cfg, mask)
         losses[it - 1] = loss.detach()
         poses[it - 1] = w2c.detach()
