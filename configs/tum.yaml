@@ -18,6 +18,9 @@ tracking:
   # Twice SplaTAM's 0.5: colour carries fr1_rpy's fast rotations, where depth alone misleads;
   # ATE RMSE 2.90 against 3.21 cm (H100, undistorted, measured; CPU 160x120: 2.67 against 2.76).
   color_weight: 1.0
+  # Coarse to fine: up to 30 iterations at 320x240 first, for fr1_rpy's fast rotations: ATE RMSE
+  # 2.79 / 2.80 cm against 2.89 / 2.91 without (H100, two calls); 0.79 against 0.68 s/frame in one call.
+  coarse_iters: 30
 mapping:
   iters: 30
   first_frame_iters: 300

@@ -130,6 +130,7 @@ class RasterState:
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
         self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
+        self.pool: dict[str, wp.array] | None = None  # the series' shared arrays (IntersectionBudget.buffers)
 
 
 class IntersectionBudget:
@@ -151,15 +152,24 @@ class IntersectionBudget:
         ...     if budget.end():
         ...         break
 
+    With ``reuse_buffers`` the renders of the series also share their Warp arrays (outputs,
+    intermediates, gradients): allocating some twenty-five of them per render is host time that
+    the optimisation loops pay every iteration. A render's outputs and gradients then hold only
+    until the next render of the series, so each render must be done with (its backward run,
+    its outputs no longer read) before the next one starts: one render per iteration, as in the
+    tracking and mapping loops.
+
     Args:
         headroom: capacity over the calibrating render's count (>= 1).
+        reuse_buffers: let the renders of the series share their arrays (see above).
     """
 
-    def __init__(self, headroom: float = 1.25):
+    def __init__(self, headroom: float = 1.25, reuse_buffers: bool = False):
         if not headroom >= 1.0:
             raise ValueError(f"IntersectionBudget headroom must be >= 1, got {headroom}")
         self.headroom = headroom
         self.capacity = 0
+        self.buffers: dict[str, wp.array] | None = {} if reuse_buffers else None
         self._peak: wp.array | None = None  # [1] int32, largest count since begin()
         self._calibrating = True
 
@@ -190,9 +200,10 @@ def run_with_budget(series: Callable[[IntersectionBudget | None], T], headroom: 
 
     Each overflow grows the budget and reruns the series; after ``attempts`` overflows the
     series runs once more with exactly sized renders (``series(None)``), which always fit. The
-    series must start from the same state each time (the tracker and mapper rebuild theirs).
+    series must start from the same state each time (the tracker and mapper rebuild theirs), and
+    render once per iteration: its renders share their buffers (``reuse_buffers``).
     """
-    budget = IntersectionBudget(headroom)
+    budget = IntersectionBudget(headroom, reuse_buffers=True)
     for _ in range(attempts):
         budget.begin()
         result = series(budget)
@@ -201,13 +212,22 @@ def run_with_budget(series: Callable[[IntersectionBudget | None], T], headroom: 
     return series(None)
 
 
-def _zeros(shape, dtype, device):
-    return wp.zeros(shape, dtype=dtype, device=device)
+def _array(pool: dict[str, wp.array] | None, name: str, size: int, dtype, device: str, zero: bool) -> wp.array:
+    """A [size] array: ``pool[name]`` when it fits (cleared if ``zero``), else a new one kept there.
 
-
-def _empty(shape, dtype, device):
-    # for buffers a kernel overwrites entirely: clearing them would be one more launch per render
-    return wp.empty(shape, dtype=dtype, device=device)
+    ``zero=False`` is for buffers a kernel overwrites entirely: clearing them would be one more
+    launch per render."""
+    dtype = wp.float32 if dtype is float else dtype  # what a float array reports as its dtype
+    if pool is not None:
+        a = pool.get(name)
+        if a is not None and a.shape == (size,) and a.dtype == dtype and str(a.device) == device:
+            if zero:
+                a.zero_()
+            return a
+    a = wp.zeros(size, dtype=dtype, device=device) if zero else wp.empty(size, dtype=dtype, device=device)
+    if pool is not None:
+        pool[name] = a
+    return a
 
 
 def raster_forward(
@@ -231,15 +251,19 @@ def raster_forward(
     st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
     n = means.shape[0]
     K = intrinsics
-    st.xy = _empty(n, wp.vec2, device)
-    st.inv_sigma = _empty(n, wp.vec2, device)
-    st.depth = _empty(n, float, device)
-    st.opacity = _empty(n, float, device)
-    st.tile_rect = _empty(n, wp.vec4i, device)
-    st.tile_count = _empty(n, wp.int32, device)
+    # shared with the other renders of the series where the budget says so (never for Tape
+    # outputs, which carry their own gradients)
+    pool = budget.buffers if budget is not None and not outputs_require_grad else None
+    st.pool = pool
+    st.xy = _array(pool, "xy", n, wp.vec2, device, zero=False)
+    st.inv_sigma = _array(pool, "inv_sigma", n, wp.vec2, device, zero=False)
+    st.depth = _array(pool, "depth", n, float, device, zero=False)
+    st.opacity = _array(pool, "opacity", n, float, device, zero=False)
+    st.tile_rect = _array(pool, "tile_rect", n, wp.vec4i, device, zero=False)
+    st.tile_count = _array(pool, "tile_count", n, wp.int32, device, zero=False)
     num_tiles = st.tiles_x * st.tiles_y
-    st.tile_start = _zeros(num_tiles, wp.int32, device)
-    st.tile_end = _zeros(num_tiles, wp.int32, device)
+    st.tile_start = _array(pool, "tile_start", num_tiles, wp.int32, device, zero=True)
+    st.tile_end = _array(pool, "tile_end", num_tiles, wp.int32, device, zero=True)
     capacity = 0
     if n > 0:
         wp.launch(
@@ -249,7 +273,7 @@ def raster_forward(
             outputs=[st.xy, st.inv_sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
             device=device, record_tape=False,
         )
-        inclusive = _empty(n, wp.int32, device)
+        inclusive = _array(pool, "inclusive", n, wp.int32, device, zero=False)
         wp.utils.array_scan(st.tile_count, inclusive, inclusive=True)
         if budget is None or budget._calibrating:
             capacity = int(inclusive[n - 1 : n].numpy()[0])  # the host sync a budget saves
@@ -261,9 +285,9 @@ def raster_forward(
         else:
             capacity = budget.capacity
     st.capacity = capacity
-    st.sorted_ids = _empty(max(2 * capacity, 1), wp.int32, device)
+    st.sorted_ids = _array(pool, "sorted_ids", max(2 * capacity, 1), wp.int32, device, zero=False)
     if capacity > 0:
-        keys = _empty(2 * capacity, wp.int64, device)
+        keys = _array(pool, "keys", 2 * capacity, wp.int64, device, zero=False)
         wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, inclusive, st.tiles_x, capacity],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
         tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
@@ -276,11 +300,15 @@ def raster_forward(
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
     p = K.width * K.height
     # every pixel is written (the arrays are exactly H * W)
-    st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
-    st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=outputs_require_grad)
-    st.out_depth_sq = _empty(p, float, device)
-    st.out_transmittance = _empty(p, float, device)
-    st.out_last = _empty(p, wp.int32, device)
+    if pool is None:
+        st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
+        st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=outputs_require_grad)
+    else:
+        st.out_values = _array(pool, "out_values", p, vecF, device, zero=False)
+        st.out_depth = _array(pool, "out_depth", p, float, device, zero=False)
+    st.out_depth_sq = _array(pool, "out_depth_sq", p, float, device, zero=False)
+    st.out_transmittance = _array(pool, "out_transmittance", p, float, device, zero=False)
+    st.out_last = _array(pool, "out_last", p, wp.int32, device, zero=False)
     wp.launch(
         fwd, dim=num_tiles * st.tile * st.tile,
         inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.inv_sigma, st.depth, st.opacity, values,
@@ -311,21 +339,21 @@ def raster_backward(
     drawn = n > 0 and st.capacity > 0
     # the projection backward writes every Gaussian's means/radius/opacity gradient; the others
     # are accumulated with atomics (or stay zero when nothing is drawn)
-    per_gaussian = _empty if drawn else _zeros
+    pool = st.pool
     out = {
-        "values": _zeros(n, vecF, device),
-        "means": per_gaussian(n, wp.vec3, device),
-        "log_radii": per_gaussian(n, float, device),
-        "opacity_logits": per_gaussian(n, float, device),
-        "w2c": _zeros(1, wp.mat44, device),
+        "values": _array(pool, "grad_values", n, vecF, device, zero=True),
+        "means": _array(pool, "grad_means", n, wp.vec3, device, zero=not drawn),
+        "log_radii": _array(pool, "grad_log_radii", n, float, device, zero=not drawn),
+        "opacity_logits": _array(pool, "grad_opacity_logits", n, float, device, zero=not drawn),
+        "w2c": _array(pool, "grad_w2c", 1, wp.mat44, device, zero=True),
     }
     if not drawn:
         return out
-    g_xy = _zeros(n, wp.vec2, device)
-    g_sigma = _zeros(n, wp.vec2, device)
-    g_depth = _zeros(n, float, device)
-    g_opacity = _zeros(n, float, device)
-    pose_partial = _zeros(int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device)
+    g_xy = _array(pool, "grad_xy", n, wp.vec2, device, zero=True)
+    g_sigma = _array(pool, "grad_sigma", n, wp.vec2, device, zero=True)
+    g_depth = _array(pool, "grad_depth", n, float, device, zero=True)
+    g_opacity = _array(pool, "grad_opacity", n, float, device, zero=True)
+    pose_partial = _array(pool, "pose_partial", int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device, zero=True)
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
         bwd, dim=num_tiles * st.tile * st.tile,

@@ -345,18 +345,21 @@ def _render_with_grads(scene: dict, w2c: torch.Tensor, budget=None):
     return out, {k: v.grad for k, v in ps.items()}
 
 
+@pytest.mark.parametrize("reuse_buffers", [False, True])
 @pytest.mark.parametrize("device", DEVICES)
-def test_budget_render_equals_exact_render(device):
-    """Renders sized by a budget (no host sync, padded sort) equal exactly sized ones: outputs
-    bit for bit, gradients too on the CPU (on CUDA the order of the backward's atomic additions
-    varies from run to run, so there they agree to rounding)."""
+def test_budget_render_equals_exact_render(device, reuse_buffers):
+    """Renders sized by a budget (no host sync, padded sort), with or without shared buffers,
+    equal exactly sized ones: outputs bit for bit, gradients too on the CPU (on CUDA the order
+    of the backward's atomic additions varies from run to run, so there they agree to rounding)."""
     scene = {k: v.to(device) for k, v in random_scene(11).items()}
     w2c = torch.eye(4, device=device)
     exact, g_exact = _render_with_grads(scene, w2c)
-    budget = IntersectionBudget(headroom=3.0)  # most of the sort is padding
+    budget = IntersectionBudget(headroom=3.0, reuse_buffers=reuse_buffers)  # most of the sort is padding
     budget.begin()
+    pointers = []
     for _ in range(2):  # the first render calibrates, the second uses the capacity
         out, g = _render_with_grads(scene, w2c, budget)
+        pointers.append(out.depth.data_ptr())
         for name in FIELDS:
             assert torch.equal(getattr(out, name), getattr(exact, name)), name
         for name in g:
@@ -365,6 +368,8 @@ def test_budget_render_equals_exact_render(device):
             else:
                 assert torch.allclose(g[name], g_exact[name], rtol=1e-5, atol=1e-6 * g_exact[name].abs().max().item()), name
     assert budget.end()
+    if reuse_buffers:  # the second render wrote into the first one's arrays
+        assert pointers[0] == pointers[1] and budget.buffers
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -14,7 +14,7 @@ from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.mapping import _optimise_map, map_frames
 from stamics_warp.render import RenderSettings, render_map
-from stamics_warp.tracking import downsample_frame, early_stop, track_frame
+from stamics_warp.tracking import _optimise_pose, downsample_frame, early_stop, track_frame
 
 K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
 SETTINGS = RenderSettings(check_inputs=False)
@@ -71,6 +71,9 @@ def test_tracking_result_does_not_depend_on_how_often_losses_are_read():
     assert lagged.iterations == every.iterations
     assert lagged.loss == every.loss and lagged.initial_loss == every.initial_loss
     assert torch.equal(lagged.w2c, every.w2c)
+    # track_frame's renders share their buffers (run_with_budget); exactly sized fresh ones agree
+    fresh = _optimise_pose(gmap, rgb, depth, K, init, TrackingConfig(**base, check_every=6), SETTINGS, None)
+    assert fresh.iterations == every.iterations and torch.equal(fresh.w2c, every.w2c)
     # and the tracker did its job: closer to the true pose than it started
     assert centre_error(every.w2c, gt) < 0.3 * centre_error(init, gt)
 
@@ -125,8 +128,8 @@ def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom)
     overflows = []
     if headroom is not None:
         class TightBudget(render_module.IntersectionBudget):
-            def __init__(self, headroom=1.0):
-                super().__init__(1.0)
+            def __init__(self, headroom=1.0, reuse_buffers=False):
+                super().__init__(1.0, reuse_buffers)
 
             def end(self):
                 ok = super().end()
