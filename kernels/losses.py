@@ -1,7 +1,12 @@
-"""Per-pixel kernels of the tracking loss (stamics_warp.tracking.tracking_loss is the definition):
-    e_p = m_p (w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|),  s_p = max(S_p, s_min)
-with D, C, S the rendered depth, colour and silhouette and m the pixel mask. The backward writes
-the gradient of sum_p e_p times an upstream scalar read on the device.
+"""Per-pixel kernels of the L1 losses, with D, C, S the rendered depth, colour and silhouette,
+s_p = max(S_p, s_min) and sums over pixels p. The backward kernels write the gradient of sum_p e_p
+times an upstream scalar read on the device.
+
+Tracking (stamics_warp.tracking.tracking_loss is the definition), m the pixel mask:
+    e_p = m_p (w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|)
+Mapping, the L1 and coverage terms of stamics_warp.mapping.mapping_loss, v the valid-depth
+pixels, n_v their number (read on the device), P the pixel count:
+    e_p = v_p (w_d |D_p / s_p - D_obs_p| + w_s (1 - S_p)) / n_v + w_c sum_c |C_pc - C_obs_pc| / (3 P)
 """
 import warp as wp
 
@@ -72,3 +77,64 @@ def tracking_l1_backward(
     grad_silhouette[p] = 0.0
     if s >= s_min:
         grad_silhouette[p] = -d_inv * inv * inv
+
+
+@wp.kernel
+def mapping_l1_forward(
+    color: wp.array2d(dtype=float),  # [P, 3]
+    depth: wp.array(dtype=float),  # [P]
+    silhouette: wp.array(dtype=float),  # [P]
+    rgb: wp.array2d(dtype=float),  # [P, 3]
+    depth_obs: wp.array(dtype=float),  # [P] 0 = no depth
+    num_valid: wp.array(dtype=float),  # [1] pixels with depth (at least 1)
+    w_depth: float,
+    w_color: float,  # already divided by 3 P
+    w_silhouette: float,
+    s_min: float,
+    loss: wp.array(dtype=float),  # [P]
+):
+    p = wp.tid()
+    e = float(0.0)
+    for c in range(3):
+        e += w_color * wp.abs(color[p, c] - rgb[p, c])
+    d_obs = depth_obs[p]
+    if d_obs > 0.0:
+        s = silhouette[p]
+        e += (w_depth * wp.abs(depth[p] / wp.max(s, s_min) - d_obs) + w_silhouette * (1.0 - s)) / num_valid[0]
+    loss[p] = e
+
+
+@wp.kernel
+def mapping_l1_backward(
+    color: wp.array2d(dtype=float),
+    depth: wp.array(dtype=float),
+    silhouette: wp.array(dtype=float),
+    rgb: wp.array2d(dtype=float),
+    depth_obs: wp.array(dtype=float),
+    num_valid: wp.array(dtype=float),
+    w_depth: float,
+    w_color: float,
+    w_silhouette: float,
+    s_min: float,
+    grad_out: wp.array(dtype=float),  # [1] d total / d sum_p e_p
+    grad_color: wp.array2d(dtype=float),  # [P, 3]
+    grad_depth: wp.array(dtype=float),  # [P]
+    grad_silhouette: wp.array(dtype=float),  # [P]
+):
+    p = wp.tid()
+    g = grad_out[0]
+    for c in range(3):
+        grad_color[p, c] = g * w_color * sign_of(color[p, c] - rgb[p, c])
+    grad_depth[p] = 0.0
+    grad_silhouette[p] = 0.0
+    d_obs = depth_obs[p]
+    if d_obs > 0.0:
+        gv = g / num_valid[0]
+        s = silhouette[p]
+        inv = 1.0 / wp.max(s, s_min)
+        kd = gv * w_depth * sign_of(depth[p] * inv - d_obs)
+        grad_depth[p] = kd * inv
+        gs = -gv * w_silhouette
+        if s >= s_min:  # d (D / max(s, s_min)) / d s = -D / s^2 above the floor, 0 below
+            gs -= kd * depth[p] * inv * inv
+        grad_silhouette[p] = gs

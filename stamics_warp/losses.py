@@ -1,4 +1,5 @@
-"""Training losses with fused Warp kernels: SSIM for the mapping loss, the tracking L1.
+"""Training losses with fused Warp kernels: SSIM and the L1 terms of the mapping loss, the
+tracking L1.
 
 ``fused_ssim(img, ref)`` equals ``stamics_warp.eval.image.ssim`` (same window, constants and
 valid-window definition; the metric stays the plain PyTorch reference the tests compare with)
@@ -8,6 +9,8 @@ mapping loop, which evaluates it once per iteration on full-resolution frames.
 ``fused_tracking_loss`` is the tracking L1 (defined in ``stamics_warp.tracking.tracking_loss``)
 in two launches instead of some thirty: the tracking loop spent about 1.5 ms of its 7.5 ms
 iteration on host time between launches (room0, H100; the gain itself is not measured yet).
+``fused_mapping_l1`` does the same for the depth, colour and coverage terms of the mapping loss
+(``stamics_warp.mapping.mapping_loss``), whose iterations on TUM are bound by host time too.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ import torch
 import warp as wp
 
 from stamics_warp.eval.image import SSIM_K1, SSIM_K2, gaussian_window
-from stamics_warp.kernels.losses import tracking_l1_backward, tracking_l1_forward
+from stamics_warp.kernels.losses import mapping_l1_backward, mapping_l1_forward, tracking_l1_backward, tracking_l1_forward
 from stamics_warp.kernels.ssim import ssim_backward_columns, ssim_backward_rows, ssim_map_and_partials, ssim_rows
 from stamics_warp.render import warp_device
 
@@ -156,3 +159,66 @@ def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: to
             raise ValueError(f"{name} must be float32 (a render's output), got {t.dtype}")
     return _FusedTrackingL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float(),
                                   float(depth_weight), float(color_weight), float(silhouette_floor))
+
+
+class _FusedMappingL1(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, color, depth, silhouette, rgb, depth_obs, w_depth: float, w_color: float, w_silhouette: float,
+                s_min: float):
+        p = depth.numel()
+        tensors = [t.detach().reshape(shape).contiguous() for t, shape in
+                   ((color, (p, 3)), (depth, (p,)), (silhouette, (p,)), (rgb, (p, 3)), (depth_obs, (p,)))]
+        num_valid = (tensors[4] > 0).sum().clamp_min(1).float().reshape(1)  # on the device: no sync
+        weights = (w_depth, w_color / (3.0 * p), w_silhouette, s_min)
+        per_pixel = torch.empty(p, device=depth.device)
+        with wp.ScopedDevice(warp_device(depth.device)):
+            wp.launch(mapping_l1_forward, dim=p, inputs=[*(wp.from_torch(t) for t in tensors), wp.from_torch(num_valid),
+                                                         *weights], outputs=[wp.from_torch(per_pixel)])
+        ctx.save_for_backward(*tensors, num_valid)
+        ctx.weights = weights
+        ctx.shapes = (color.shape, depth.shape)
+        return per_pixel.sum()
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        tensors = ctx.saved_tensors
+        p = tensors[1].numel()
+        dev = tensors[1].device
+        g_color, g_depth, g_sil = torch.empty(p, 3, device=dev), torch.empty(p, device=dev), torch.empty(p, device=dev)
+        with wp.ScopedDevice(warp_device(dev)):
+            wp.launch(mapping_l1_backward, dim=p,
+                      inputs=[*(wp.from_torch(t) for t in tensors), *ctx.weights,
+                              wp.from_torch(grad_out.reshape(1).float().contiguous())],
+                      outputs=[wp.from_torch(g_color), wp.from_torch(g_depth), wp.from_torch(g_sil)])
+        color_shape, depth_shape = ctx.shapes
+        return (g_color.reshape(color_shape), g_depth.reshape(depth_shape), g_sil.reshape(depth_shape),
+                None, None, None, None, None, None)
+
+
+def fused_mapping_l1(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,
+                     depth_obs: torch.Tensor, depth_weight: float, color_weight: float, silhouette_weight: float,
+                     silhouette_floor: float = 1e-3) -> torch.Tensor:
+    """depth_weight mean_v |D / s - D_obs| + color_weight mean |C - C_obs| + silhouette_weight mean_v (1 - S),
+    with s = max(S, silhouette_floor), mean_v over pixels with observed depth (0 when there are
+    none) and the colour mean over every pixel and channel; differentiable in colour, depth and
+    silhouette.
+
+    Args:
+        color: [H, W, 3] rendered; depth, silhouette: [H, W] rendered (depth the raw sum).
+        rgb: [H, W, 3] observed; depth_obs: [H, W] observed (0 = none).
+    Returns:
+        0-dim tensor.
+    Raises:
+        ValueError: on mismatched shapes, dtypes or devices.
+    """
+    h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
+    for name, t, shape in (("color", color, (h, w, 3)), ("depth", depth, (h, w)), ("silhouette", silhouette, (h, w)),
+                           ("rgb", rgb, (h, w, 3)), ("depth_obs", depth_obs, (h, w))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
+        if t.device != depth.device:
+            raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
+        if t.dtype != torch.float32:
+            raise ValueError(f"{name} must be float32, got {t.dtype}")
+    return _FusedMappingL1.apply(color, depth, silhouette, rgb, depth_obs, float(depth_weight), float(color_weight),
+                                 float(silhouette_weight), float(silhouette_floor))

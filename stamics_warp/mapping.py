@@ -1,8 +1,9 @@
 """Map building: Gaussians from depth, densification, mapping iterations and pruning.
 
 Mapping optimises every Gaussian parameter with the poses fixed, one frame per iteration drawn
-from the current frame and its selected keyframes. Loss (SplaTAM): depth L1 + w_c ((1 - s) L1 +
-s (1 - SSIM)) on colour, means over valid-depth pixels, no silhouette mask.
+from the current frame and its selected keyframes. Loss (SplaTAM's, see ``mapping_loss``): depth
+L1 + w_c ((1 - s) L1 + s (1 - SSIM)) on colour, no silhouette mask, plus a coverage term that
+keeps observed surfaces opaque; depth terms are means over valid-depth pixels.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.keyframes import Keyframe, backproject
-from stamics_warp.losses import fused_ssim
+from stamics_warp.losses import fused_mapping_l1, fused_ssim
 from stamics_warp.render import RenderSettings, render, render_map, run_with_budget
 
 
@@ -75,24 +76,23 @@ def densify(
     return gmap.concat(new), len(new)
 
 
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x`` over ``mask`` (0 when the mask is empty), without a host sync."""
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp_min(1.0)
-
-
 def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig) -> torch.Tensor:
-    valid = depth > 0
-    # Silhouette-normalised depth, as in tracking: with the raw sum the cheapest fix for a
-    # not-yet-opaque surface is to push its Gaussians back, which biases the geometry.
-    depth_l1 = masked_mean((out.normalized_depth - depth).abs(), valid)
-    color_l1 = (out.color - rgb).abs().mean()
-    color = (1.0 - cfg.ssim_weight) * color_l1
+    """w_d mean_v |D / s - D_obs| + w_c ((1 - l) mean |C - C_obs| + l (1 - SSIM(C, C_obs)))
+    + w_s mean_v (1 - S), with s = max(S, 1e-3), mean_v over pixels with observed depth, l the
+    SSIM weight.
+
+    The depth is silhouette-normalised, as in tracking: with the raw sum the cheapest fix for a
+    not-yet-opaque surface is to push its Gaussians back, which biases the geometry. The last
+    term keeps observed surfaces opaque. The L1 and coverage terms run as one fused kernel
+    (stamics_warp.losses.fused_mapping_l1), the SSIM as another (fused_ssim).
+    Args:
+        out: the render (RenderOutput); rgb: [H, W, 3] and depth: [H, W] observed (0 = none).
+    """
+    loss = fused_mapping_l1(out.color, out.depth, out.silhouette, rgb, depth, cfg.depth_weight,
+                            cfg.color_weight * (1.0 - cfg.ssim_weight), cfg.silhouette_weight)
     if cfg.ssim_weight > 0:
-        color = color + cfg.ssim_weight * (1.0 - fused_ssim(out.color.clamp(0, 1), rgb))
-    # Observed surfaces are opaque: pull the silhouette to 1 where depth was measured.
-    coverage = masked_mean(1.0 - out.silhouette, valid)
-    return cfg.depth_weight * depth_l1 + cfg.color_weight * color + cfg.silhouette_weight * coverage
+        loss = loss + cfg.color_weight * cfg.ssim_weight * (1.0 - fused_ssim(out.color.clamp(0, 1), rgb))
+    return loss
 
 
 @dataclass

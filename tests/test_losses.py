@@ -100,3 +100,44 @@ def test_fused_tracking_loss_rejects_bad_shapes():
         fused_tracking_loss(torch.zeros(4, 5, 4), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
     with pytest.raises(ValueError, match="float32"):
         fused_tracking_loss(torch.zeros(4, 5, 3).double(), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
+
+
+# ------------------------------------------------------------------------------ mapping loss
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("no_depth", [False, True])
+def test_fused_mapping_l1_matches_definition(device, no_depth):
+    from stamics_warp.losses import fused_mapping_l1
+
+    g = torch.Generator().manual_seed(1)
+    h, w = 13, 17
+    color, depth = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    sil = torch.rand(h, w, generator=g)
+    sil[0, :4] = 1e-4  # below the floor: the depth term gives the silhouette no gradient there
+    rgb, depth_obs = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    depth_obs[3:6] = 0.0  # no depth: only the colour term sees these pixels
+    if no_depth:
+        depth_obs.zero_()
+    wd, wc, ws = 1.0, 0.4, 0.8
+    leaves = [t.to(device).requires_grad_(True) for t in (color, depth, sil)]
+    refs = [t.detach().clone().double().requires_grad_(True) for t in (color, depth, sil)]
+    fused = fused_mapping_l1(*leaves, rgb.to(device), depth_obs.to(device), wd, wc, ws)
+    valid = depth_obs > 0  # the definition, in float64 autograd
+    n = max(int(valid.sum()), 1)
+    s = refs[2].clamp_min(1e-3)
+    expected = (wd * ((refs[1] / s - depth_obs).abs() * valid).sum() / n + wc * (refs[0] - rgb).abs().mean()
+                + ws * ((1 - refs[2]) * valid).sum() / n)
+    (2.0 * fused).backward()
+    (2.0 * expected).backward()
+    assert abs(fused.item() - expected.item()) < 1e-5 * abs(expected.item())
+    for got, want in zip(leaves, refs):
+        assert torch.allclose(got.grad.double().cpu(), want.grad, rtol=1e-4, atol=1e-6 * want.grad.abs().max().item())
+
+
+def test_fused_mapping_l1_rejects_bad_input():
+    from stamics_warp.losses import fused_mapping_l1
+
+    z = torch.zeros(4, 5)
+    with pytest.raises(ValueError, match="rgb"):
+        fused_mapping_l1(torch.zeros(4, 5, 3), z, z, torch.zeros(4, 6, 3), z, 1.0, 0.5, 1.0)
+    with pytest.raises(ValueError, match="float32"):
+        fused_mapping_l1(torch.zeros(4, 5, 3), z.double(), z, torch.zeros(4, 5, 3), z, 1.0, 0.5, 1.0)

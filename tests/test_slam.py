@@ -133,7 +133,7 @@ def test_reconstruct_cli_reports_missing_data(tmp_path, capsys):
 def test_losses_without_mask_indexing_match_indexed_definitions():
     """The sync-free losses (mask products) equal their boolean-indexed definitions."""
     from stamics_warp.config import MappingConfig, TrackingConfig
-    from stamics_warp.mapping import mapping_loss, masked_mean
+    from stamics_warp.mapping import mapping_loss
     from stamics_warp.render import RenderOutput
     from stamics_warp.tracking import tracking_loss
 
@@ -151,9 +151,6 @@ def test_losses_without_mask_indexing_match_indexed_definitions():
                 + cfg.color_weight * (out.color / sil[..., None] - rgb).abs().sum(-1)[mask].sum())
     assert torch.allclose(tracking_loss(out, rgb, depth, cfg, mask), expected, rtol=1e-5)
 
-    x = torch.rand(h, w, generator=g)
-    assert torch.allclose(masked_mean(x, depth > 0), x[depth > 0].mean())
-    assert float(masked_mean(x, torch.zeros_like(mask))) == 0.0
     mcfg = MappingConfig(ssim_weight=0.0)
     valid = depth > 0
     expected_map = (mcfg.depth_weight * (out.depth / sil - depth).abs()[valid].mean()
