@@ -102,19 +102,22 @@ def fused_ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: fl
     return _FusedSSIM.apply(img, ref, window, float(sigma), float(max_val))
 
 
-class _FusedTrackingL1(torch.autograd.Function):
+class _PixelL1(torch.autograd.Function):
+    """A per-pixel L1 loss of kernels/losses.py: (forward, backward) kernels taking colour, depth,
+    silhouette, observed colour and depth, one extra array and scalar weights."""
+
     @staticmethod
-    def forward(ctx, color, depth, silhouette, rgb, depth_obs, mask, w_depth: float, w_color: float, s_min: float):
+    def forward(ctx, color, depth, silhouette, rgb, depth_obs, extra, kernels, weights: tuple):
         p = depth.numel()
         tensors = [t.detach().reshape(shape).contiguous() for t, shape in
-                   ((color, (p, 3)), (depth, (p,)), (silhouette, (p,)), (rgb, (p, 3)), (depth_obs, (p,)), (mask, (p,)))]
+                   ((color, (p, 3)), (depth, (p,)), (silhouette, (p,)), (rgb, (p, 3)), (depth_obs, (p,)))]
+        tensors.append(extra.contiguous())
         per_pixel = torch.empty(p, device=depth.device)
         with wp.ScopedDevice(warp_device(depth.device)):
-            wp.launch(tracking_l1_forward, dim=p, inputs=[*(wp.from_torch(t) for t in tensors), w_depth, w_color, s_min],
+            wp.launch(kernels[0], dim=p, inputs=[*(wp.from_torch(t) for t in tensors), *weights],
                       outputs=[wp.from_torch(per_pixel)])
         ctx.save_for_backward(*tensors)
-        ctx.weights = (w_depth, w_color, s_min)
-        ctx.shapes = (color.shape, depth.shape)
+        ctx.kernels, ctx.weights, ctx.shapes = kernels, weights, (color.shape, depth.shape)
         return per_pixel.sum()
 
     @staticmethod
@@ -124,13 +127,29 @@ class _FusedTrackingL1(torch.autograd.Function):
         dev = tensors[1].device
         g_color, g_depth, g_sil = torch.empty(p, 3, device=dev), torch.empty(p, device=dev), torch.empty(p, device=dev)
         with wp.ScopedDevice(warp_device(dev)):
-            wp.launch(tracking_l1_backward, dim=p,
+            # grad_out stays on the device (no host read)
+            wp.launch(ctx.kernels[1], dim=p,
                       inputs=[*(wp.from_torch(t) for t in tensors), *ctx.weights,
                               wp.from_torch(grad_out.reshape(1).float().contiguous())],
                       outputs=[wp.from_torch(g_color), wp.from_torch(g_depth), wp.from_torch(g_sil)])
         color_shape, depth_shape = ctx.shapes
         return (g_color.reshape(color_shape), g_depth.reshape(depth_shape), g_sil.reshape(depth_shape),
-                None, None, None, None, None, None)
+                None, None, None, None, None)
+
+
+def _check_pixel_inputs(depth: torch.Tensor, **tensors: torch.Tensor) -> None:
+    """ValueError unless ``depth`` is [H, W] and each of ``tensors`` (names ending in "color" or
+    "rgb" [H, W, 3], the others [H, W]) matches it in shape and device; renders must be float32."""
+    h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
+    for name, t in (("depth", depth), *tensors.items()):
+        shape = (h, w, 3) if name in ("color", "rgb") else (h, w)
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
+        if t.device != depth.device:
+            raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
+    for name, t in (("color", tensors["color"]), ("depth", depth), ("silhouette", tensors["silhouette"])):
+        if t.dtype != torch.float32:
+            raise ValueError(f"{name} must be float32 (a render's output), got {t.dtype}")
 
 
 def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,
@@ -145,54 +164,12 @@ def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: to
     Returns:
         0-dim tensor.
     Raises:
-        ValueError: on mismatched shapes or devices.
+        ValueError: on mismatched shapes, devices or non-float32 renders.
     """
-    h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
-    for name, t, shape in (("color", color, (h, w, 3)), ("depth", depth, (h, w)), ("silhouette", silhouette, (h, w)),
-                           ("rgb", rgb, (h, w, 3)), ("depth_obs", depth_obs, (h, w)), ("mask", mask, (h, w))):
-        if tuple(t.shape) != shape:
-            raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
-        if t.device != depth.device:
-            raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
-    for name, t in (("color", color), ("depth", depth), ("silhouette", silhouette)):
-        if t.dtype != torch.float32:
-            raise ValueError(f"{name} must be float32 (a render's output), got {t.dtype}")
-    return _FusedTrackingL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float(),
-                                  float(depth_weight), float(color_weight), float(silhouette_floor))
-
-
-class _FusedMappingL1(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, color, depth, silhouette, rgb, depth_obs, w_depth: float, w_color: float, w_silhouette: float,
-                s_min: float):
-        p = depth.numel()
-        tensors = [t.detach().reshape(shape).contiguous() for t, shape in
-                   ((color, (p, 3)), (depth, (p,)), (silhouette, (p,)), (rgb, (p, 3)), (depth_obs, (p,)))]
-        num_valid = (tensors[4] > 0).sum().clamp_min(1).float().reshape(1)  # on the device: no sync
-        weights = (w_depth, w_color / (3.0 * p), w_silhouette, s_min)
-        per_pixel = torch.empty(p, device=depth.device)
-        with wp.ScopedDevice(warp_device(depth.device)):
-            wp.launch(mapping_l1_forward, dim=p, inputs=[*(wp.from_torch(t) for t in tensors), wp.from_torch(num_valid),
-                                                         *weights], outputs=[wp.from_torch(per_pixel)])
-        ctx.save_for_backward(*tensors, num_valid)
-        ctx.weights = weights
-        ctx.shapes = (color.shape, depth.shape)
-        return per_pixel.sum()
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        tensors = ctx.saved_tensors
-        p = tensors[1].numel()
-        dev = tensors[1].device
-        g_color, g_depth, g_sil = torch.empty(p, 3, device=dev), torch.empty(p, device=dev), torch.empty(p, device=dev)
-        with wp.ScopedDevice(warp_device(dev)):
-            wp.launch(mapping_l1_backward, dim=p,
-                      inputs=[*(wp.from_torch(t) for t in tensors), *ctx.weights,
-                              wp.from_torch(grad_out.reshape(1).float().contiguous())],
-                      outputs=[wp.from_torch(g_color), wp.from_torch(g_depth), wp.from_torch(g_sil)])
-        color_shape, depth_shape = ctx.shapes
-        return (g_color.reshape(color_shape), g_depth.reshape(depth_shape), g_sil.reshape(depth_shape),
-                None, None, None, None, None, None)
+    _check_pixel_inputs(depth, color=color, silhouette=silhouette, rgb=rgb, depth_obs=depth_obs, mask=mask)
+    return _PixelL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float().reshape(-1),
+                          (tracking_l1_forward, tracking_l1_backward),
+                          (float(depth_weight), float(color_weight), float(silhouette_floor)))
 
 
 def fused_mapping_l1(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,
@@ -209,16 +186,11 @@ def fused_mapping_l1(color: torch.Tensor, depth: torch.Tensor, silhouette: torch
     Returns:
         0-dim tensor.
     Raises:
-        ValueError: on mismatched shapes, dtypes or devices.
+        ValueError: on mismatched shapes, devices or non-float32 renders.
     """
-    h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
-    for name, t, shape in (("color", color, (h, w, 3)), ("depth", depth, (h, w)), ("silhouette", silhouette, (h, w)),
-                           ("rgb", rgb, (h, w, 3)), ("depth_obs", depth_obs, (h, w))):
-        if tuple(t.shape) != shape:
-            raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
-        if t.device != depth.device:
-            raise ValueError(f"{name} is on {t.device} but depth is on {depth.device}")
-        if t.dtype != torch.float32:
-            raise ValueError(f"{name} must be float32, got {t.dtype}")
-    return _FusedMappingL1.apply(color, depth, silhouette, rgb, depth_obs, float(depth_weight), float(color_weight),
-                                 float(silhouette_weight), float(silhouette_floor))
+    _check_pixel_inputs(depth, color=color, silhouette=silhouette, rgb=rgb, depth_obs=depth_obs)
+    num_valid = (depth_obs > 0).sum().clamp_min(1).float().reshape(1)  # [1], on the device: no sync
+    weights = (float(depth_weight), float(color_weight) / (3.0 * depth.numel()), float(silhouette_weight),
+               float(silhouette_floor))
+    return _PixelL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), num_valid,
+                          (mapping_l1_forward, mapping_l1_backward), weights)
