@@ -165,6 +165,9 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                        seconds_per_frame_after_first=float(np.mean(frame_s[1:])) if len(frame_s) > 1 else float(frame_s[0]),
                        tracking_seconds_per_frame=float(np.mean([s["tracking_s"] for s in stats])),
                        tracking_iters_mean=float(np.mean([s["tracking_iters"] for s in stats[1:]])) if len(stats) > 1 else 0.0)
+    if stats and all("mapping_s" in s for s in stats):  # checkpoints of older versions lack it
+        metrics.update(mapping_seconds_per_frame=float(np.mean([s["mapping_s"] for s in stats])),
+                       first_frame_mapping_seconds=float(stats[0]["mapping_s"]))
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise RuntimeError(f"refusing to write non-finite metrics {bad} to {out / 'metrics.json'}")

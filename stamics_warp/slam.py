@@ -229,6 +229,7 @@ def run_slam(
             state.gmap, added = densify(state.gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
         current = Keyframe(i, w2c, rgb, depth)
         map_stats = {"loss": float("nan")}
+        t_map = time.perf_counter()
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
@@ -241,9 +242,13 @@ def run_slam(
         if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
             keyframes.append(current)
             state.keyframe_ids.append(i)
-        dt = time.perf_counter() - t0
+        t_end = time.perf_counter()
+        dt = t_end - t0
+        # mapping_s covers keyframe selection, map_frames and pruning (map_frames ends with a host
+        # read of its loss, so the time includes the GPU's work)
         state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
-                            "tracking_s": t_track, "frame_s": dt, "gaussians": len(state.gmap), "added": added,
+                            "tracking_s": t_track, "mapping_s": t_end - t_map, "frame_s": dt,
+                            "gaussians": len(state.gmap), "added": added,
                             "mapping_loss": map_stats["loss"]})
         state.next_frame = i + 1
         state.rng_state = gen.get_state()

@@ -61,7 +61,10 @@ def test_outputs_written(full_run):
     assert list((out / "renders").glob("*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame",
-            "first_frame_seconds", "seconds_per_frame_after_first"} <= set(metrics)
+            "first_frame_seconds", "seconds_per_frame_after_first", "mapping_seconds_per_frame",
+            "first_frame_mapping_seconds"} <= set(metrics)
+    assert 0 < metrics["first_frame_mapping_seconds"] <= metrics["first_frame_seconds"]
+    assert metrics["mapping_seconds_per_frame"] + metrics["tracking_seconds_per_frame"] <= metrics["seconds_per_frame"]
     assert metrics["seconds_per_frame"] == pytest.approx(
         (metrics["first_frame_seconds"] + (FRAMES - 1) * metrics["seconds_per_frame_after_first"]) / FRAMES)
     ts, est = read_tum(out / "traj_est.txt")
