@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,9 @@ from stamics_warp import __version__
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.export._common import SH_C0, UpAxis, map_arrays, prepare_output_path
 from stamics_warp.gaussians import GaussianMap
+
+if TYPE_CHECKING:  # annotations only: pxr is imported inside the functions that use it
+    from pxr import UsdVol
 
 #: Version of the stage layout above, stored as ``stamics:layoutVersion`` on /World/Gaussians.
 LAYOUT_VERSION = 1
@@ -247,7 +251,7 @@ def _write_instancers(stage, parent_path, a: dict, sphere_sigma: float, class_na
                 _primvar(prim, "semanticEmbedding", T.FloatArray, _vt_float(feats[s]), element_size=c)
 
 
-def _write_splats(stage, path, a: dict) -> "UsdVol.ParticleField3DGaussianSplat":
+def _write_splats(stage, path, a: dict) -> UsdVol.ParticleField3DGaussianSplat:
     from pxr import Sdf, Vt, UsdVol
 
     splat = UsdVol.ParticleField3DGaussianSplat.Define(stage, path)
