@@ -138,8 +138,8 @@ class _PixelL1(torch.autograd.Function):
 
 
 def _check_pixel_inputs(depth: torch.Tensor, **tensors: torch.Tensor) -> None:
-    """ValueError unless ``depth`` is [H, W] and each of ``tensors`` (names ending in "color" or
-    "rgb" [H, W, 3], the others [H, W]) matches it in shape and device; renders must be float32."""
+    """ValueError unless ``depth`` is [H, W] and each of ``tensors`` ("color" and "rgb" [H, W, 3],
+    the others [H, W]) matches it in shape and device; renders must be float32."""
     h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
     for name, t in (("depth", depth), *tensors.items()):
         shape = (h, w, 3) if name in ("color", "rgb") else (h, w)

@@ -300,9 +300,9 @@ def raster_forward(
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
     p = K.width * K.height
     # every pixel is written (the arrays are exactly H * W)
-    if pool is None:
-        st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=outputs_require_grad)
-        st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=outputs_require_grad)
+    if outputs_require_grad:  # Tape outputs carry their own gradient arrays: never pooled
+        st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=True)
+        st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=True)
     else:
         st.out_values = _array(pool, "out_values", p, vecF, device, zero=False)
         st.out_depth = _array(pool, "out_depth", p, float, device, zero=False)

@@ -64,22 +64,36 @@ def test_bad_input_raises_value_error(img, ref, message):
         fused_ssim(img, ref)
 
 
+# ------------------------------------------------------------------------------ per-pixel L1 losses
+def pixel_loss_inputs(seed: int, device: str, h: int = 13, w: int = 17):
+    """(generator, float32 leaves [colour, depth, silhouette] on ``device``, their float64 CPU
+    copies, observed rgb, observed depth) for the per-pixel L1 losses. A few silhouettes sit below
+    the 1e-3 floor, where the depth term gives the silhouette no gradient."""
+    g = torch.Generator().manual_seed(seed)
+    color, depth = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    sil = torch.rand(h, w, generator=g)
+    sil[0, :4] = 1e-4
+    rgb, depth_obs = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    leaves = [t.to(device).requires_grad_(True) for t in (color, depth, sil)]
+    refs = [t.detach().clone().double().requires_grad_(True) for t in (color, depth, sil)]
+    return g, leaves, refs, rgb, depth_obs
+
+
+def assert_grads_match(leaves, refs, atol_fraction: float) -> None:
+    for got, want in zip(leaves, refs):
+        assert torch.allclose(got.grad.double().cpu(), want.grad, rtol=1e-4,
+                              atol=atol_fraction * want.grad.abs().max().item())
+
+
 # ------------------------------------------------------------------------------ tracking loss
 @pytest.mark.parametrize("device", DEVICES)
 def test_fused_tracking_loss_matches_definition(device):
     from stamics_warp.config import TrackingConfig
     from stamics_warp.losses import fused_tracking_loss
 
-    g = torch.Generator().manual_seed(0)
-    h, w = 13, 17
-    color, depth = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
-    sil = torch.rand(h, w, generator=g)
-    sil[0, :4] = 1e-4  # below the floor: no silhouette gradient there
-    rgb, depth_obs = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
-    mask = torch.rand(h, w, generator=g) > 0.3
+    g, leaves, refs, rgb, depth_obs = pixel_loss_inputs(0, device)
+    mask = torch.rand(*depth_obs.shape, generator=g) > 0.3
     cfg = TrackingConfig(depth_weight=1.0, color_weight=0.7)
-    leaves = [t.to(device).requires_grad_(True) for t in (color, depth, sil)]
-    refs = [t.detach().clone().double().requires_grad_(True) for t in (color, depth, sil)]
     fused = fused_tracking_loss(*leaves, rgb.to(device), depth_obs.to(device), mask.to(device), 1.0, 0.7)
     s = refs[2].clamp_min(1e-3)  # the definition, in float64 autograd
     m = mask.double()
@@ -88,8 +102,7 @@ def test_fused_tracking_loss_matches_definition(device):
     (3.0 * fused).backward()
     (3.0 * expected).backward()
     assert abs(fused.item() - expected.item()) < 1e-4 * abs(expected.item())
-    for got, want in zip(leaves, refs):
-        assert torch.allclose(got.grad.double().cpu(), want.grad, rtol=1e-4, atol=1e-5 * want.grad.abs().max().item())
+    assert_grads_match(leaves, refs, atol_fraction=1e-5)
 
 
 def test_fused_tracking_loss_rejects_bad_shapes():
@@ -108,18 +121,11 @@ def test_fused_tracking_loss_rejects_bad_shapes():
 def test_fused_mapping_l1_matches_definition(device, no_depth):
     from stamics_warp.losses import fused_mapping_l1
 
-    g = torch.Generator().manual_seed(1)
-    h, w = 13, 17
-    color, depth = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
-    sil = torch.rand(h, w, generator=g)
-    sil[0, :4] = 1e-4  # below the floor: the depth term gives the silhouette no gradient there
-    rgb, depth_obs = torch.rand(h, w, 3, generator=g), torch.rand(h, w, generator=g) * 2
+    _, leaves, refs, rgb, depth_obs = pixel_loss_inputs(1, device)
     depth_obs[3:6] = 0.0  # no depth: only the colour term sees these pixels
     if no_depth:
         depth_obs.zero_()
     wd, wc, ws = 1.0, 0.4, 0.8
-    leaves = [t.to(device).requires_grad_(True) for t in (color, depth, sil)]
-    refs = [t.detach().clone().double().requires_grad_(True) for t in (color, depth, sil)]
     fused = fused_mapping_l1(*leaves, rgb.to(device), depth_obs.to(device), wd, wc, ws)
     valid = depth_obs > 0  # the definition, in float64 autograd
     n = max(int(valid.sum()), 1)
@@ -129,8 +135,7 @@ def test_fused_mapping_l1_matches_definition(device, no_depth):
     (2.0 * fused).backward()
     (2.0 * expected).backward()
     assert abs(fused.item() - expected.item()) < 1e-5 * abs(expected.item())
-    for got, want in zip(leaves, refs):
-        assert torch.allclose(got.grad.double().cpu(), want.grad, rtol=1e-4, atol=1e-6 * want.grad.abs().max().item())
+    assert_grads_match(leaves, refs, atol_fraction=1e-6)
 
 
 def test_fused_mapping_l1_rejects_bad_input():
