@@ -159,7 +159,9 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
         cv2.imwrite(str(out / "renders" / f"frame{i:06d}.png"), pic)
     if stats:
         frame_s = [s["frame_s"] for s in stats]
-        # frame 0 maps for first_frame_iters and pays for CUDA/Warp start-up: reported apart
+        # frame 0 maps for first_frame_iters: reported apart; the start-up before it as well
+        if "startup_s" in stats[0]:
+            metrics["startup_seconds"] = float(stats[0]["startup_s"])
         metrics.update(seconds_per_frame=float(np.mean(frame_s)),
                        first_frame_seconds=float(frame_s[0]),
                        seconds_per_frame_after_first=float(np.mean(frame_s[1:])) if len(frame_s) > 1 else float(frame_s[0]),

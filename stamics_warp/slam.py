@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +15,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from stamics_warp.camera import invert_poses
+from stamics_warp.camera import Intrinsics, invert_poses
 from stamics_warp.config import SLAMConfig, config_to_dict
 from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_dataset
 from stamics_warp.gaussians import GaussianMap
@@ -65,6 +65,32 @@ def open_sequence(cfg: SLAMConfig, data_root: str | Path | None = None, progress
     if len(ds) == 0:
         raise ValueError(f"{root}: the sequence has no frames after slicing (start={d.start}, end={d.end}, stride={d.stride})")
     return ds
+
+
+def warm_up(cfg: SLAMConfig, device: torch.device) -> float:
+    """Pay the run's one-off start-up costs before its first frame. Returns their seconds.
+
+    One tracking and one mapping iteration on a tiny synthetic wall load (compiling them on a
+    first run) the Warp modules the loop launches, import what ``torch.optim.Adam`` imports on
+    first use (torch._dynamo: 2.5 s on the 2-core CPU VM) and start the CUDA libraries, so that
+    frame 0's time is its own work, as a later frame's is. Touches no state of the run.
+    """
+    t0 = time.perf_counter()
+    size = 16
+    K = Intrinsics(fx=size, fy=size, cx=size / 2, cy=size / 2, width=size, height=size)
+    rgb = torch.full((size, size, 3), 0.5, device=device)  # [H, W, 3]
+    depth = torch.ones(size, size, device=device)  # [H, W]
+    w2c = torch.eye(4, device=device)
+    settings = cfg.render.settings()
+    gmap = initial_map(rgb, depth, w2c, K, cfg.init)
+    track_frame(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=1, coarse_iters=min(cfg.tracking.coarse_iters, 1)),
+                settings)
+    densify(gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
+    map_frames(gmap, [Keyframe(0, w2c, rgb, depth)], K, replace(cfg.mapping, iters=1), settings,
+               torch.Generator().manual_seed(0))
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - t0
 
 
 @dataclass
@@ -182,6 +208,7 @@ def run_slam(
             rgb, depth = frame_tensors(ds[i], device)
             keyframes.append(Keyframe(i, state.w2c[i], rgb, depth))
 
+    startup_s = warm_up(cfg, device)
     bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
                dynamic_ncols=True)
     t_start = time.perf_counter()
@@ -250,6 +277,8 @@ def run_slam(
                             "tracking_s": t_track, "mapping_s": t_end - t_map, "frame_s": dt,
                             "gaussians": len(state.gmap), "added": added,
                             "mapping_loss": map_stats["loss"]})
+        if i == 0:
+            state.stats[0]["startup_s"] = startup_s  # slam.warm_up, before frame 0
         state.next_frame = i + 1
         state.rng_state = gen.get_state()
         bar.update(1)

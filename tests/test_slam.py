@@ -12,7 +12,7 @@ import torch
 from stamics_warp.config import load_config
 from stamics_warp.data.generated import SceneSpec, generate_scene
 from stamics_warp.eval.trajectory import read_tum
-from stamics_warp.slam import run_slam
+from stamics_warp.slam import run_slam, warm_up
 
 FRAMES = 6
 
@@ -62,7 +62,8 @@ def test_outputs_written(full_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame",
             "first_frame_seconds", "seconds_per_frame_after_first", "mapping_seconds_per_frame",
-            "first_frame_mapping_seconds"} <= set(metrics)
+            "first_frame_mapping_seconds", "startup_seconds"} <= set(metrics)
+    assert metrics["startup_seconds"] > 0
     assert 0 < metrics["first_frame_mapping_seconds"] <= metrics["first_frame_seconds"]
     assert metrics["mapping_seconds_per_frame"] + metrics["tracking_seconds_per_frame"] <= metrics["seconds_per_frame"]
     assert metrics["seconds_per_frame"] == pytest.approx(
@@ -70,6 +71,13 @@ def test_outputs_written(full_run):
     ts, est = read_tum(out / "traj_est.txt")
     assert est.shape == (FRAMES, 4, 4)
     np.testing.assert_allclose(est, full_run.est_c2w, atol=1e-5)
+
+
+def test_warm_up_leaves_the_global_random_stream_alone(small_scene):
+    cfg = small_config(small_scene, "tracking.coarse_iters=2")  # the coarse stage is warmed up too
+    before = torch.get_rng_state()
+    assert warm_up(cfg, torch.device("cpu")) > 0
+    assert torch.equal(torch.get_rng_state(), before)
 
 
 def test_resume_gives_the_same_result(small_scene, full_run, tmp_path):
