@@ -5,6 +5,10 @@ the per-Gaussian tile counts). The sort buffers hold a host-chosen ``capacity``:
 the caller read it back, or a budget (render.IntersectionBudget) that saves that host sync.
 Slots past M are padded with a key that sorts last; overlaps past the capacity are dropped and
 the render is then incomplete, which the budget detects and its caller redoes.
+
+After the sort, ``gather_sorted_gaussians`` copies what the per-pixel loops test for every
+Gaussian of a tile (centre, 1/sigma, opacity) into arrays in sorted order: the loops then read
+consecutive entries (cached lines) instead of chasing ``sorted_ids[k]`` into random ones.
 """
 import warp as wp
 
@@ -85,3 +89,25 @@ def tile_ranges_from_keys(
         tile_end[tile] = k + 1
     elif int(keys[k + 1] >> wp.int64(32)) != tile:
         tile_end[tile] = k + 1
+
+
+@wp.kernel
+def gather_sorted_gaussians(
+    sorted_ids: wp.array(dtype=wp.int32),  # [>= capacity] Gaussian of each sorted overlap
+    xy: wp.array(dtype=wp.vec2),  # [N]
+    inv_sigma: wp.array(dtype=wp.vec2),  # [N]
+    opacity: wp.array(dtype=float),  # [N]
+    inclusive: wp.array(dtype=wp.int32),  # [N]
+    n: int,
+    capacity: int,
+    sorted_geometry: wp.array(dtype=wp.vec4),  # [capacity] (u, v, 1/sx, 1/sy) per sorted overlap
+    sorted_opacity: wp.array(dtype=float),  # [capacity]
+):
+    k = wp.tid()
+    if k >= wp.min(num_overlaps(inclusive, n), capacity):
+        return  # padding: no tile range reaches it
+    g = sorted_ids[k]
+    c = xy[g]
+    s = inv_sigma[g]
+    sorted_geometry[k] = wp.vec4(c[0], c[1], s[0], s[1])
+    sorted_opacity[k] = opacity[g]

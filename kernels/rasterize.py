@@ -43,10 +43,11 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         tile_start: wp.array(dtype=wp.int32),  # [tiles]
         tile_end: wp.array(dtype=wp.int32),  # [tiles]
         sorted_ids: wp.array(dtype=wp.int32),  # [M]
-        xy: wp.array(dtype=wp.vec2),  # [N]
-        inv_sigma: wp.array(dtype=wp.vec2),  # [N] 1 / screen-space std (multiplications, not divisions, per pixel)
+        # [M] in sorted order (binning.gather_sorted_gaussians): (u, v, 1/sx, 1/sy), the inverse
+        # screen-space std so that the per-pixel loops multiply instead of dividing
+        sorted_geometry: wp.array(dtype=wp.vec4),
+        sorted_opacity: wp.array(dtype=float),  # [M]
         depth: wp.array(dtype=float),  # [N]
-        opacity: wp.array(dtype=float),  # [N]
         values: wp.array(dtype=vecF),  # [N] colour + features
         width: int,
         height: int,
@@ -77,17 +78,16 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         end = tile_end[tile]
         last = start
         for k in range(start, end):
-            g = sorted_ids[k]
-            c = xy[g]
-            s = inv_sigma[g]
-            dx = (fpx - c[0]) * s[0]
-            dy = (fpy - c[1]) * s[1]
-            a = wp.min(alpha_max, opacity[g] * wp.exp(-0.5 * (dx * dx + dy * dy)))
+            q = sorted_geometry[k]
+            dx = (fpx - q[0]) * q[2]
+            dy = (fpy - q[1]) * q[3]
+            a = wp.min(alpha_max, sorted_opacity[k] * wp.exp(-0.5 * (dx * dx + dy * dy)))
             if a < min_alpha:
                 continue
             T_next = T * (1.0 - a)
             if T_next < t_eps:
                 break
+            g = sorted_ids[k]
             w = a * T
             acc = acc + w * values[g]
             d = depth[g]
@@ -105,10 +105,9 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
     def rasterize_backward(
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
-        xy: wp.array(dtype=wp.vec2),
-        inv_sigma: wp.array(dtype=wp.vec2),
+        sorted_geometry: wp.array(dtype=wp.vec4),
+        sorted_opacity: wp.array(dtype=float),
         depth: wp.array(dtype=float),
-        opacity: wp.array(dtype=float),
         values: wp.array(dtype=vecF),
         width: int,
         height: int,
@@ -155,14 +154,12 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         behind_d = float(0.0)
         k = lane_max(last) - 1
         while k >= start:
-            g = sorted_ids[k]
-            c = xy[g]
-            s = inv_sigma[g]
-            dx = (fpx - c[0]) * s[0]
-            dy = (fpy - c[1]) * s[1]
+            q = sorted_geometry[k]
+            s = wp.vec2(q[2], q[3])
+            dx = (fpx - q[0]) * s[0]
+            dy = (fpy - q[1]) * s[1]
             gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
-            o = opacity[g]
-            a_raw = o * gauss
+            a_raw = sorted_opacity[k] * gauss
             a = wp.min(alpha_max, a_raw)
             used = k < last and a >= min_alpha
             g_val = vecF()
@@ -170,6 +167,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
             g_o = float(0.0)
             g_xy = wp.vec2()
             g_s = wp.vec2()
+            g = sorted_ids[k]
             if used:
                 inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
                 T = T * inv_om  # transmittance in front of this Gaussian

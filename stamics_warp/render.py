@@ -18,7 +18,7 @@ import warp as wp
 
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
-from stamics_warp.kernels.binning import emit_tile_keys, pad_tile_keys, tile_ranges_from_keys
+from stamics_warp.kernels.binning import emit_tile_keys, gather_sorted_gaussians, pad_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
 from stamics_warp.kernels.rasterize import make_rasterize_kernels
 
@@ -298,6 +298,12 @@ def raster_forward(
         wp.utils.radix_sort_pairs(keys, st.sorted_ids, capacity, 0, 32 + tile_bits)
         wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity],
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
+    st.sorted_geometry = _array(pool, "sorted_geometry", max(capacity, 1), wp.vec4, device, zero=False)
+    st.sorted_opacity = _array(pool, "sorted_opacity", max(capacity, 1), float, device, zero=False)
+    if capacity > 0:
+        wp.launch(gather_sorted_gaussians, dim=capacity,
+                  inputs=[st.sorted_ids, st.xy, st.inv_sigma, st.opacity, inclusive, n, capacity],
+                  outputs=[st.sorted_geometry, st.sorted_opacity], device=device, record_tape=False)
     p = K.width * K.height
     # every pixel is written (the arrays are exactly H * W)
     if outputs_require_grad:  # Tape outputs carry their own gradient arrays: never pooled
@@ -311,7 +317,7 @@ def raster_forward(
     st.out_last = _array(pool, "out_last", p, wp.int32, device, zero=False)
     wp.launch(
         fwd, dim=num_tiles * st.tile * st.tile,
-        inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.xy, st.inv_sigma, st.depth, st.opacity, values,
+        inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, values,
                 K.width, K.height, st.tiles_x, settings.min_alpha, settings.alpha_max, settings.t_eps],
         outputs=[st.out_values, st.out_depth, st.out_depth_sq, st.out_transmittance, st.out_last],
         device=device, block_dim=st.tile * st.tile, record_tape=False,
@@ -357,7 +363,7 @@ def raster_backward(
     num_tiles = st.tiles_x * st.tiles_y
     wp.launch(
         bwd, dim=num_tiles * st.tile * st.tile,
-        inputs=[st.tile_start, st.sorted_ids, st.xy, st.inv_sigma, st.depth, st.opacity, st.values,
+        inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
                 int(want_appearance), st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
