@@ -1,0 +1,48 @@
+"""Every Warp kernel module compiles for the GPU, also on machines without one.
+
+CI and most development machines have no GPU, so code that only the CUDA build sees (the
+warp-lane snippets of kernels/lanes.py, the rasterizer's thread-block layout) would otherwise be
+compiled for the first time on a user's card. Warp ships NVRTC, which compiles without a driver:
+each module is compiled ahead of time to PTX for sm_90 (H100/H200) here.
+"""
+from __future__ import annotations
+
+import pytest
+import warp as wp
+
+from stamics_warp.kernels import binning, elementwise, losses, projection, rasterize, ssim
+
+CUDA_ARCH = 90  # sm_90: the H100/H200 cards the benchmarks run on
+
+
+@wp.kernel
+def _probe(x: wp.array(dtype=float)):
+    x[wp.tid()] = 1.0
+
+
+def _compile_to_ptx(module, out_dir) -> list:
+    """Compile ``module`` for CUDA_ARCH into ``out_dir``; the PTX files written."""
+    wp.compile_aot_module(module, arch=CUDA_ARCH, module_dir=str(out_dir), use_ptx=True)
+    return [p for p in out_dir.iterdir() if p.name.endswith(f".sm{CUDA_ARCH}.ptx") and p.stat().st_size > 0]
+
+
+@pytest.fixture(scope="module")
+def nvrtc(tmp_path_factory) -> None:
+    """Skip where this Warp build has no CUDA compiler (a trivial kernel does not compile)."""
+    try:
+        _compile_to_ptx(_probe.module, tmp_path_factory.mktemp("probe"))
+    except Exception as exc:
+        pytest.skip(f"this Warp build cannot compile CUDA code: {exc}")
+
+
+@pytest.mark.parametrize("module", [binning, projection, losses, ssim, elementwise], ids=lambda m: m.__name__)
+def test_kernel_module_compiles_for_cuda(module, nvrtc, tmp_path):
+    assert len(_compile_to_ptx(module, tmp_path)) == 1
+
+
+@pytest.mark.parametrize("num_channels", [3, 4])
+def test_rasterizer_compiles_for_cuda(num_channels, nvrtc, tmp_path):
+    """Forward and backward (with the warp-lane sums) for colour and colour + one feature."""
+    _, forward, backward = rasterize.make_rasterize_kernels(num_channels, 16)
+    for kernel in (forward, backward):
+        assert len(_compile_to_ptx(kernel.module, tmp_path / kernel.key)) == 1
