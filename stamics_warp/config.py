@@ -393,6 +393,7 @@ def load_config(name: str | Path | None = None, overrides: list[str] | None = No
         where = str(path)
         for _, data in _read_yaml_chain(path):
             merged = _merge(merged, data)
+    cfg = build_dataclass(SLAMConfig, merged, where)  # an error in the files names the file
     for text in overrides or []:
         keys, value = parse_override(text)
         node = merged
@@ -401,7 +402,8 @@ def load_config(name: str | Path | None = None, overrides: list[str] | None = No
             if not isinstance(node, dict):
                 raise ConfigError(f"override '{text}': '{k}' is not a section")
         node[keys[-1]] = value
-    return build_dataclass(SLAMConfig, merged, where)
+        cfg = build_dataclass(SLAMConfig, merged, f"override '{text}': config")  # ...and in an override, the override
+    return cfg
 
 
 def config_to_dict(cfg) -> dict:

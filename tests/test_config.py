@@ -55,6 +55,12 @@ def test_bad_override(override, message):
         load_config("default", [override])
 
 
+def test_bad_override_is_named_not_the_file():
+    with pytest.raises(ConfigError, match=r"^override 'tracking.itrs=3': config.tracking: unknown key\(s\) \['itrs'\]") as err:
+        load_config("default", ["tracking.iters=5", "tracking.itrs=3"])
+    assert "default.yaml" not in str(err.value)
+
+
 def test_missing_and_circular(tmp_path: Path):
     with pytest.raises(FileNotFoundError, match="nosuch"):
         load_config("nosuch")
