@@ -21,6 +21,10 @@ tracking:
   # Coarse to fine: up to 30 iterations at 320x240 first, for fr1_rpy's fast rotations: ATE RMSE
   # 2.79 / 2.80 cm against 2.89 / 2.91 without (H100, two calls); 0.79 against 0.68 s/frame in one call.
   coarse_iters: 30
+  # fr1's auto exposure changes surface brightness by up to 17% between frames (0.81-1.57 of
+  # frame 0's over these 120; docs/data.md): estimate a gain and bias per frame with the pose.
+  # CPU 160x120: ATE RMSE 2.42 against 2.55 cm, PSNR 23.8 against 22.0 dB (lr_exposure 0.003: 2.43).
+  exposure: true
 mapping:
   iters: 30
   first_frame_iters: 300

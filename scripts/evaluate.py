@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         device = choose_device(args.device)
         state, _ = load_checkpoint(out / CHECKPOINT_NAME, device)
         ds = open_sequence(cfg, args.data, progress=not args.no_progress)
-        metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress=not args.no_progress)
+        metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress=not args.no_progress,
+                               exposures=state.exposures)
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

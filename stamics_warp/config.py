@@ -103,6 +103,12 @@ class TrackingConfig:
         coarse_dilation: screen-space variance (coarse pixels^2) added to every Gaussian in the
             coarse stage: the observed image is an average over factor x factor pixels, and
             Gaussians narrower than a coarse pixel would otherwise fall between pixel centres.
+        exposure: estimate the frame's affine exposure (log gain, bias; stamics_warp.exposure) with
+            the pose, from the previous frame's bias and the gain that matches the frame's
+            brightness to the render's, and bring its colours to the map's exposure before
+            densification and mapping (for auto-exposure cameras).
+        lr_exposure: Adam learning rate of the log gain and the bias (0.01 unsettled the pose:
+            ATE 0.27 against 0.16 cm on a generated scene without exposure changes).
         use_gt_pose: skip tracking and use ground truth (mapping-only runs).
         constant_velocity: initialise from the last two poses.
         max_step_m: a tracked camera moving further than this in one frame counts as diverged.
@@ -121,6 +127,8 @@ class TrackingConfig:
     coarse_iters: int = 0
     coarse_factor: int = 2
     coarse_dilation: float = 0.25
+    exposure: bool = False
+    lr_exposure: float = 0.001
     use_gt_pose: bool = False
     constant_velocity: bool = True
     max_step_m: float = 0.5
@@ -136,6 +144,8 @@ class TrackingConfig:
             raise ValueError(f"coarse_factor must be >= 2, got {self.coarse_factor}")
         if not self.coarse_dilation >= 0:
             raise ValueError(f"coarse_dilation must be >= 0, got {self.coarse_dilation}")
+        if not self.lr_exposure > 0:
+            raise ValueError(f"lr_exposure must be > 0, got {self.lr_exposure}")
 
 
 @dataclass

@@ -16,6 +16,7 @@ from stamics_warp.data import RGBDDataset
 from stamics_warp.data.base import relative_poses
 from stamics_warp.eval.image import MaskMode, depth_l1, ms_ssim, psnr, ssim
 from stamics_warp.eval.trajectory import ate, write_tum
+from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.render import RenderSettings, render_map
 
@@ -33,8 +34,12 @@ def _lpips_model(device):
 def evaluate_rendering(
     gmap: GaussianMap, ds: RGBDDataset, w2c: list[torch.Tensor], device: torch.device, every: int = 1,
     settings: RenderSettings = RenderSettings(check_inputs=False), progress: bool = True, splatam_every: int = 0,
+    exposures: list[torch.Tensor] | None = None,
 ) -> tuple[dict, list[tuple[int, np.ndarray]]]:
     """Render the final map at the estimated poses and compare with the frames.
+
+    With ``exposures`` ([2] per frame, estimated by tracking) each render is first shown at its
+    frame's exposure (stamics_warp.exposure.expose), as the pose is its frame's estimate too.
 
     Every ``every``-th frame: PSNR and depth L1 over pixels with valid observed depth, SSIM,
     MS-SSIM and LPIPS on the whole image. Every ``splatam_every``-th frame (0: none), the
@@ -59,7 +64,8 @@ def evaluate_rendering(
         depth = torch.from_numpy(frame.depth).to(device)
         with torch.no_grad():
             out = render_map(gmap, w2c[i].to(device), ds.intrinsics, settings)
-        img = out.color.clamp(0, 1)
+        color = out.color if exposures is None else expose(out.color, out.silhouette, exposures[i].to(device))
+        img = color.clamp(0, 1)
         valid = depth > 0
         depth_l1_cm = 100.0 * float(depth_l1(out.depth, depth, mask=valid))
         if i in indices:
@@ -132,8 +138,11 @@ def trajectory_picture(est_c2w: np.ndarray, gt_c2w: np.ndarray | None, size: int
 
 
 def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[torch.Tensor], device: torch.device,
-                 stats: list[dict], progress: bool = True) -> dict:
-    """Compute every metric of a run and write trajectories, pictures and metrics.json."""
+                 stats: list[dict], progress: bool = True, exposures: list[torch.Tensor] | None = None) -> dict:
+    """Compute every metric of a run and write trajectories, pictures and metrics.json.
+
+    ``exposures``: the frames' estimated exposures, used only when ``cfg.tracking.exposure``.
+    """
     n = len(w2c)
     est_c2w = invert_poses(w2c)
     timestamps = ds.timestamps()[:n]
@@ -152,7 +161,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                                ate_median_cm=100 * res.median_m, ate_max_cm=100 * res.max_m)
     cv2.imwrite(str(out / "trajectory.png"), trajectory_picture(est_c2w, gt))
     render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, cfg.render.settings(),
-                                                  progress=progress, splatam_every=cfg.output.splatam_eval_every)
+                                                  progress=progress, splatam_every=cfg.output.splatam_eval_every,
+                                                  exposures=exposures if cfg.tracking.exposure else None)
     metrics.update(render_metrics)
     (out / "renders").mkdir(exist_ok=True)
     for i, pic in pictures[: cfg.output.image_frames]:
@@ -179,7 +189,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
 
 def write_outputs(out: Path, cfg, ds: RGBDDataset, state, device, progress: bool) -> dict:
     """Evaluate and export at the end of a run."""
-    metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress)
+    metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress, state.exposures)
     est_c2w = invert_poses(state.w2c)
     from stamics_warp.export import export_scene
 

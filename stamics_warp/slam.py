@@ -18,6 +18,7 @@ from tqdm import tqdm
 from stamics_warp.camera import Intrinsics, invert_poses
 from stamics_warp.config import SLAMConfig, config_to_dict
 from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_dataset
+from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
 from stamics_warp.mapping import densify, initial_map, map_frames, map_is_finite, prune
@@ -104,6 +105,7 @@ class SLAMState:
     scene_radius: float
     rng_state: torch.Tensor
     stats: list[dict] = field(default_factory=list)
+    exposures: list[torch.Tensor] = field(default_factory=list)  # [2] (log_gain, bias) per processed frame
 
 
 def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDataset) -> None:
@@ -111,6 +113,7 @@ def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDatas
         "format": CHECKPOINT_FORMAT,
         "map": state.gmap.state_dict(),
         "w2c": [w.detach().cpu() for w in state.w2c],
+        "exposures": [e.detach().cpu() for e in state.exposures],
         "poses_c2w": invert_poses(state.w2c),
         "intrinsics": ds.intrinsics.as_dict(),
         "keyframe_ids": list(state.keyframe_ids),
@@ -142,8 +145,15 @@ def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
         scene_radius=float(payload["scene_radius"]),
         rng_state=payload["rng_state"],
         stats=list(payload.get("stats", [])),
+        # checkpoints written before exposure was estimated: every frame as the map
+        exposures=[e.to(device) for e in payload.get("exposures", [])] or [identity_exposure(device) for _ in payload["w2c"]],
     )
     return state, payload.get("config", {})
+
+
+def map_colours(rgb: torch.Tensor, exposure: torch.Tensor, cfg: SLAMConfig) -> torch.Tensor:
+    """[H, W, 3] a frame's colours at the map's exposure (unchanged unless tracking estimates exposure)."""
+    return to_map_exposure(rgb, exposure) if cfg.tracking.exposure else rgb
 
 
 def frame_tensors(frame, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,7 +216,7 @@ def run_slam(
     if state is not None:
         for i in state.keyframe_ids:
             rgb, depth = frame_tensors(ds[i], device)
-            keyframes.append(Keyframe(i, state.w2c[i], rgb, depth))
+            keyframes.append(Keyframe(i, state.w2c[i], map_colours(rgb, state.exposures[i], cfg), depth))
 
     startup_s = warm_up(cfg, device)
     bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
@@ -230,17 +240,18 @@ def run_slam(
             check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
             scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
             state = SLAMState(gmap=gmap, w2c=[w2c], keyframe_ids=[], next_frame=0, scene_radius=scene_radius,
-                              rng_state=gen.get_state())
+                              rng_state=gen.get_state(), exposures=[identity_exposure(device)])
             track_stats = {"iters": 0, "loss": 0.0}
         else:
             prev = state.w2c[i - 1]
             init = constant_velocity(prev, state.w2c[i - 2]) if (cfg.tracking.constant_velocity and i >= 2) else prev
+            exposure = state.exposures[i - 1]  # exposure changes smoothly: the previous frame's to start
             if gt_origin is not None and frame.c2w is not None:
                 w2c = torch.from_numpy(np.linalg.inv(frame.c2w) @ gt_origin).float().to(device)
                 track_stats = {"iters": 0, "loss": 0.0}
             else:
-                res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings)
-                w2c = res.w2c
+                res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings, init_exposure=exposure)
+                w2c, exposure = res.w2c, res.exposure
                 track_stats = {"iters": res.iterations, "loss": res.loss}
             if not bool(torch.isfinite(w2c).all()):
                 raise SLAMDiverged(f"frame {i}: tracking produced a non-finite pose; last good checkpoint: {ckpt_path}")
@@ -248,6 +259,8 @@ def run_slam(
             if step > cfg.tracking.max_step_m:
                 raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
             state.w2c.append(w2c)
+            state.exposures.append(exposure)
+            rgb = map_colours(rgb, exposure, cfg)  # densification and mapping see the map's exposure
         t_track = time.perf_counter() - t0
 
         # densify, then map over the current frame and its best-overlapping keyframes

@@ -6,7 +6,9 @@ excluded; the pixel set is fixed at the initial pose, and D and C are divided by
 The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the lowest-loss
 pose over the iterations is kept, and iterations stop once the loss stops improving.
 With ``coarse_iters`` > 0 a stage on the frame downsampled by ``coarse_factor`` runs first and
-hands its best pose to the full-resolution stage (coarse to fine, for fast motion).
+hands its best pose to the full-resolution stage (coarse to fine, for fast motion). With
+``exposure`` the frame's affine exposure (stamics_warp.exposure) is optimised with the pose: the
+colour term compares exp(a) C / s + b with the observation.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import torch
 
 from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
+from stamics_warp.exposure import expose, identity_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.losses import fused_tracking_loss
 from stamics_warp.render import RenderSettings, render_map, run_with_budget
@@ -30,12 +33,14 @@ class TrackingResult:
     Attributes:
         w2c: [4, 4] best world-to-camera found.
         loss: its loss; iterations: how many ran; initial_loss: loss at the initial pose.
+        exposure: [2] (log_gain, bias) found with it (the initial one when not optimised).
     """
 
     w2c: torch.Tensor
     loss: float
     initial_loss: float
     iterations: int
+    exposure: torch.Tensor
 
 
 def tracking_mask(out, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor:
@@ -49,18 +54,33 @@ def tracking_mask(out, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor
 
 
 def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig,
-                  mask: torch.Tensor | None = None) -> torch.Tensor:
+                  mask: torch.Tensor | None = None, exposure: torch.Tensor | None = None) -> torch.Tensor:
     """Summed L1 of depth and colour over ``mask`` (default: ``tracking_mask``):
     sum_p w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|, s = max(silhouette, 1e-3).
 
     rgb [H, W, 3], depth [H, W]. Depth and colour are divided by the silhouette first: the raw
     sums are short by (1 - silhouette), a bias that pulls the pose wherever coverage is partial.
-    Computed by fused Warp kernels (stamics_warp.losses): fewer launches per tracking iteration.
+    With ``exposure`` [2] (log_gain a, bias b), C is exp(a) C + b S (stamics_warp.exposure.expose),
+    so the colour term compares exp(a) C / s + b with C_obs. Computed by fused Warp kernels
+    (stamics_warp.losses): fewer launches per tracking iteration.
     """
     if mask is None:
         mask = tracking_mask(out, depth, cfg)
-    return fused_tracking_loss(out.color, out.depth, out.silhouette, rgb, depth, mask, cfg.depth_weight,
-                               cfg.color_weight)
+    color = out.color if exposure is None else expose(out.color, out.silhouette, exposure)
+    return fused_tracking_loss(color, out.depth, out.silhouette, rgb, depth, mask, cfg.depth_weight, cfg.color_weight)
+
+
+def gain_from_ratio(out, rgb: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """0-dim log gain that matches the summed brightness of ``rgb`` - ``bias`` over ``mask`` with
+    that of the render (colour over silhouette), clamped to gains of 1/4 to 4; on the device.
+
+    The start of the exposure's optimisation: a ratio of sums is unbiased by the noise and the
+    misalignment of the initial pose, and Adam's steps of ``lr_exposure`` refine it from there
+    (alone they would need 100 iterations at 0.001 for a 10% change).
+    """
+    seen = (out.color.detach() / out.silhouette.detach().clamp_min(1e-3).unsqueeze(-1) * mask.unsqueeze(-1)).sum()
+    observed = ((rgb - bias) * mask.unsqueeze(-1)).sum()
+    return torch.log((observed / seen.clamp_min(1e-6)).clamp(0.25, 4.0))
 
 
 def quat_trans_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -131,6 +151,7 @@ def track_frame(
     init_w2c: torch.Tensor,
     cfg: TrackingConfig,
     settings: RenderSettings,
+    init_exposure: torch.Tensor | None = None,
 ) -> TrackingResult:
     """Optimise the world-to-camera pose of one frame against the fixed map.
 
@@ -138,39 +159,49 @@ def track_frame(
         gmap: the map (not modified).
         rgb: [H, W, 3] observed colour; depth: [H, W] observed depth (0 = none).
         intrinsics: the camera; init_w2c: [4, 4] initial pose.
+        init_exposure: [2] (log_gain, bias) to start from when ``cfg.exposure`` (default: the
+            map's own, zeros); ignored otherwise.
     Returns:
         TrackingResult with the best pose (``iterations`` counts both stages; ``initial_loss`` is
         the first stage's).
     """
     frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
                          instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
+    exposure = identity_exposure(depth.device) if init_exposure is None else init_exposure.detach().to(depth.device)
     coarse = None
     if cfg.coarse_iters > 0:
         small_rgb, small_depth, small_K = downsample_frame(rgb, depth, intrinsics, cfg.coarse_factor)
         coarse_cfg = dataclasses.replace(cfg, iters=cfg.coarse_iters)
         coarse_settings = dataclasses.replace(settings, screen_dilation=settings.screen_dilation + cfg.coarse_dilation)
         coarse = run_with_budget(lambda budget: _optimise_pose(frozen, small_rgb, small_depth, small_K, init_w2c, coarse_cfg,
-                                                               coarse_settings, budget))
+                                                               coarse_settings, budget, exposure))
         if math.isfinite(coarse.loss):
-            init_w2c = coarse.w2c
-    fine = run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget))
+            init_w2c, exposure = coarse.w2c, coarse.exposure
+    fine = run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget,
+                                                         exposure))
     if coarse is None:
         return fine
     return TrackingResult(w2c=fine.w2c, loss=fine.loss, initial_loss=coarse.initial_loss,
-                          iterations=coarse.iterations + fine.iterations)
+                          iterations=coarse.iterations + fine.iterations, exposure=fine.exposure)
 
 
-def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget) -> TrackingResult:
+def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget,
+                   init_exposure: torch.Tensor | None = None) -> TrackingResult:
     # The losses and poses stay on the device and are read every ``check_every`` iterations:
     # a read per iteration waited for the GPU each time. Iterations past the stopping point
     # are discarded, so the result is that of checking every iteration.
     q0, t0 = quat_trans_from_w2c(init_w2c)
     q = q0.clone().requires_grad_(True)
     t = t0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}], eps=1e-15,
-                           fused=q.is_cuda)  # one launch per step instead of a dozen
+    groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
+    e0 = identity_exposure(depth.device) if init_exposure is None else init_exposure.detach().to(depth.device)
+    e = e0.clone().requires_grad_(cfg.exposure)
+    if cfg.exposure:
+        groups.append({"params": [e], "lr": cfg.lr_exposure})
+    opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda)  # fused: one launch per step instead of a dozen
     losses = torch.empty(cfg.iters, device=depth.device)  # [iters]
     poses = torch.empty(cfg.iters, 4, 4, device=depth.device)  # [iters, 4, 4]
+    exposures = torch.empty(cfg.iters, 2, device=depth.device) if cfg.exposure else None  # [iters, 2]
     mask = None
     stop = None
     for it in range(1, cfg.iters + 1):
@@ -181,9 +212,14 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
             mask = tracking_mask(out, depth, cfg).float()  # converted once, not by every loss call
-        loss = tracking_loss(out, rgb, depth, cfg, mask)
+            if cfg.exposure:
+                with torch.no_grad():
+                    e[0] = gain_from_ratio(out, rgb, mask, e[1])
+        loss = tracking_loss(out, rgb, depth, cfg, mask, e if cfg.exposure else None)
         losses[it - 1] = loss.detach()
         poses[it - 1] = w2c.detach()
+        if cfg.exposure:
+            exposures[it - 1] = e.detach()
         if it % cfg.check_every == 0 or it == cfg.iters:
             history = losses[:it].tolist()
             stop = early_stop(history, cfg)
@@ -194,6 +230,7 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
         opt.step()
     iterations, best_it = stop
     if best_it == 0:
-        return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations)
+        return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations,
+                              exposure=e0)
     return TrackingResult(w2c=poses[best_it - 1].clone(), loss=history[best_it - 1], initial_loss=history[0],
-                          iterations=iterations)
+                          iterations=iterations, exposure=exposures[best_it - 1].clone() if cfg.exposure else e0)

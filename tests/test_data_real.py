@@ -119,6 +119,21 @@ def test_tum_fr1_rpy_poses_fit_images() -> None:
     assert np.median(gt_depth) < 0.025 and np.median(ratios) < 0.2 and np.median(photo) < 0.6
 
 
+def test_tum_fr1_rpy_exposure_changes_replica_does_not() -> None:
+    """Surfaces matched through the ground truth change brightness between frames on TUM (auto
+    exposure: frames 32 -> 33 darker by 15%, 55 -> 60 by 6-12% each), not on Replica's renders:
+    what tracking.exposure models."""
+    tum = open_dataset(DatasetKind.TUM, _need("tum_fr1_rpy"), LoadOptions(end=61))
+
+    def ratio(ds, i):
+        return warp_residual(ds[i], ds[i + 1], relative_pose(ds[i].c2w, ds[i + 1].c2w), border=8).brightness_ratio
+    assert ratio(tum, 32) < 0.9 and ratio(tum, 33) > 1.1
+    assert all(ratio(tum, i) < 0.95 for i in range(55, 59))
+    assert abs(ratio(tum, 10) - 1) < 0.01  # a steady stretch
+    replica = ReplicaDataset(_need("replica/room0"), LoadOptions(end=6))
+    assert all(abs(ratio(replica, i) - 1) < 0.003 for i in range(5))
+
+
 def test_tum_undistortion() -> None:
     root = _need("tum_fr1_rpy")
     raw, und = TUMDataset(root, LoadOptions(end=3)), TUMDataset(root, LoadOptions(end=3), undistort=True)

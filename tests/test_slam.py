@@ -91,6 +91,21 @@ def test_resume_gives_the_same_result(small_scene, full_run, tmp_path):
     torch.testing.assert_close(resumed.gmap.means, full_run.gmap.means)
 
 
+def test_resume_with_exposure_gives_the_same_result(small_scene, tmp_path):
+    """The frames' estimated exposures are part of the checkpoint: resumed keyframes get the
+    colours they were mapped with."""
+    cfg = small_config(small_scene, "tracking.exposure=true")
+    whole = run_slam(cfg, tmp_path / "whole", progress=False)
+    run_slam(cfg, tmp_path / "resumed", progress=False, stop_after=3)
+    resumed = run_slam(cfg, tmp_path / "resumed", progress=False, resume=True)
+    np.testing.assert_allclose(resumed.est_c2w, whole.est_c2w, atol=1e-6)
+    torch.testing.assert_close(resumed.gmap.colors, whole.gmap.colors)
+    exposures = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)["exposures"]
+    assert len(exposures) == FRAMES and torch.equal(exposures[0], torch.zeros(2))
+    assert all(torch.isfinite(e).all() and float(e.abs().max()) < 0.1 for e in exposures)  # the scene has none
+    assert whole.metrics["ate_rmse_cm"] < 0.25
+
+
 def test_resume_without_checkpoint_is_clear(small_scene, tmp_path):
     with pytest.raises(FileNotFoundError, match="checkpoint"):
         run_slam(small_config(small_scene), tmp_path / "none", progress=False, resume=True)

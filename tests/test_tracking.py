@@ -10,6 +10,7 @@ import torch
 from stamics_warp import render as render_module
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.config import ConfigError, MappingConfig, TrackingConfig, load_config
+from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.mapping import _optimise_map, map_frames
@@ -114,8 +115,31 @@ def test_coarse_stage_recovers_a_large_motion():
     assert centre_error(both.w2c, gt) < 0.3 * centre_error(fine_only.w2c, gt)
 
 
+def test_exposure_is_estimated_with_the_pose():
+    """A frame seen 30% brighter and with a bias (an auto-exposure camera): tracking that
+    estimates exposure finds it with the pose, and explains the frame (the loss left is what the
+    pose error leaves); without it the brightness change stays in the loss."""
+    gmap = wall_map()
+    gt = small_motion(0.03, 0.02)
+    out = render_map(gmap, gt, K)
+    true_exposure = torch.tensor([math.log(1.3), -0.04])
+    rgb = expose(out.color, out.silhouette, true_exposure).detach()
+    depth = (out.normalized_depth * (out.silhouette > 0.5)).detach()
+    base = {"iters": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3, "early_stop_patience": 20, "color_weight": 1.0}
+    plain = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(**base), SETTINGS)
+    with_exposure = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(**base, exposure=True), SETTINGS)
+    assert torch.equal(plain.exposure, torch.zeros(2))  # not estimated: the map's own
+    torch.testing.assert_close(with_exposure.exposure, true_exposure, atol=0.02, rtol=0)
+    assert centre_error(with_exposure.w2c, gt) < 0.1 * centre_error(torch.eye(4), gt)
+    assert with_exposure.loss < 0.05 * plain.loss
+    # the coarse stage hands its exposure on, and a given start is used
+    coarse = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(**base, coarse_iters=20, exposure=True),
+                         SETTINGS, init_exposure=true_exposure)
+    torch.testing.assert_close(coarse.exposure, true_exposure, atol=0.02, rtol=0)
+
+
 def test_coarse_settings_are_validated():
-    for key, value in (("coarse_iters", -1), ("coarse_factor", 1), ("coarse_dilation", -0.1)):
+    for key, value in (("coarse_iters", -1), ("coarse_factor", 1), ("coarse_dilation", -0.1), ("lr_exposure", 0)):
         with pytest.raises(ConfigError, match=key):
             load_config("default", [f"tracking.{key}={value}"])
 

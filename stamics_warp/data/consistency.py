@@ -24,6 +24,9 @@ class WarpResidual:
         photometric_mean: mean |I_A - I_B(warped)| of grey intensities in [0, 1].
         photometric_median: median of the same.
         valid_fraction: share of A's pixels that land inside B with valid depth on both sides.
+        brightness_ratio: median grey of B at the warped pixels over the median grey of A's
+            pixels: 1 when the camera's exposure stayed, above 1 when B saw the surfaces brighter
+            (auto exposure turning up).
     """
 
     depth_median: float
@@ -31,6 +34,7 @@ class WarpResidual:
     photometric_mean: float
     photometric_median: float
     valid_fraction: float
+    brightness_ratio: float
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -75,7 +79,7 @@ def warp_residual(src: Frame, dst: Frame, src_to_dst: np.ndarray, max_depth_diff
     has = zd > 0
     dz = np.abs(pts[inside, 2][has] - zd[has])
     if dz.size == 0:
-        return WarpResidual(np.inf, np.inf, np.inf, np.inf, 0.0)
+        return WarpResidual(np.inf, np.inf, np.inf, np.inf, 0.0, np.nan)
     # photometric: bilinear sample of dst grey at the projected positions, on depth-consistent pixels
     consistent = dz < max_depth_diff
     grey_d = _grey(dst.rgb)
@@ -88,6 +92,7 @@ def warp_residual(src: Frame, dst: Frame, src_to_dst: np.ndarray, max_depth_diff
         photometric_mean=float(photo.mean()),
         photometric_median=float(np.median(photo)),
         valid_fraction=float(dz.size / (h * w)),
+        brightness_ratio=float(np.median(sampled) / max(float(np.median(grey_s)), 1e-6)) if sampled.size else np.nan,
     )
 
 
