@@ -23,7 +23,8 @@ tracking:
   coarse_iters: 30
   # fr1's auto exposure changes surface brightness by up to 17% between frames (0.81-1.57 of
   # frame 0's over these 120; docs/data.md): estimate a gain and bias per frame with the pose.
-  # CPU 160x120: ATE RMSE 2.42 against 2.55 cm, PSNR 23.8 against 22.0 dB (lr_exposure 0.003: 2.43).
+  # H200: ATE RMSE 2.57 against 2.75 cm, PSNR 24.1 against 22.3 dB; CPU 160x120: 2.42 against 2.55
+  # (lr_exposure 0.003 and 0.01: 2.53 and 2.54 on the H200, 2.43 on the CPU: within the spread).
   exposure: true
 mapping:
   iters: 30
