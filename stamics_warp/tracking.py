@@ -167,7 +167,7 @@ def track_frame(
     """
     frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
                          instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
-    exposure = identity_exposure(depth.device) if init_exposure is None else init_exposure.detach().to(depth.device)
+    exposure = init_exposure  # _optimise_pose starts from the map's own when None
     coarse = None
     if cfg.coarse_iters > 0:
         small_rgb, small_depth, small_K = downsample_frame(rgb, depth, intrinsics, cfg.coarse_factor)
@@ -195,7 +195,7 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     t = t0.clone().requires_grad_(True)
     groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
     e0 = identity_exposure(depth.device) if init_exposure is None else init_exposure.detach().to(depth.device)
-    e = e0.clone().requires_grad_(cfg.exposure)
+    e = e0.clone().requires_grad_(True) if cfg.exposure else e0
     if cfg.exposure:
         groups.append({"params": [e], "lr": cfg.lr_exposure})
     opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda)  # fused: one launch per step instead of a dozen
