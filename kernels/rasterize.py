@@ -3,7 +3,7 @@
 One thread per pixel; a block of threads is one tile (16x16 on the GPU), so the threads of a
 block read the same Gaussians. Colour and the C feature channels travel together as one vector
 of 3 + C floats: C and the tile size are fixed when the kernels are built
-(``make_rasterize_kernels(3 + C, tile)``).
+(``make_rasterize_kernels(3 + C, tile, staged)``).
 
 Forward, per pixel, over the tile's Gaussians sorted by depth:
     alpha_i = min(alpha_max, o_i exp(-((x-u_i)^2/sx_i^2 + (y-v_i)^2/sy_i^2) / 2)); skip if < min_alpha
@@ -14,6 +14,15 @@ Backward walks the same Gaussians in reverse from the last one used and recovers
 T_i = T_{i+1} / (1 - alpha_i) from the final transmittance, so nothing per Gaussian-pixel pair
 is stored. The lanes of a CUDA warp walk the list together and sum each Gaussian's gradients
 before one lane adds them to global memory (kernels/lanes.py; identity on the CPU).
+
+Two forms of the same two kernels, sharing the per-pair arithmetic (``pair_alpha``,
+``pair_backward``):
+- per pixel (``staged=False``, the CPU's): each thread reads the tile's Gaussians itself;
+- staged (``staged=True``, CUDA's): launched with ``wp.launch_tiled``, the block loads the tile's
+  Gaussians BATCH at a time into shared memory (one element per thread, as gsplat does: centre,
+  1/sigma, opacity, id, and colour + features and depth gathered through the ids) and every
+  pixel reads them from there; the forward stops when every pixel of the tile is done.
+  On the CPU it needs ``wp.config.enable_cpu_blocks`` (the tests run it that way).
 """
 import functools
 
@@ -31,12 +40,85 @@ def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
     return wp.vec2i(tx * tile_size + local % tile_size, ty * tile_size + local // tile_size)
 
 
+@wp.func
+def pair_alpha(q: wp.vec4, opacity: float, fpx: float, fpy: float, alpha_max: float):
+    """Scaled offsets (dx, dy), the Gaussian's falloff, the raw and the clamped alpha at a pixel.
+
+    ``q`` is (u, v, 1/sx, 1/sy)."""
+    dx = (fpx - q[0]) * q[2]
+    dy = (fpy - q[1]) * q[3]
+    gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
+    a_raw = opacity * gauss
+    return dx, dy, gauss, a_raw, wp.min(alpha_max, a_raw)
+
+
 @functools.lru_cache(maxsize=None)
-def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
-    """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``."""
+def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False):
+    """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
+
+    ``staged`` builds the shared-memory form, launched with ``wp.launch_tiled(kernel,
+    dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
+    ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``."""
     vecF = wp.types.vector(length=num_channels, dtype=wp.float32)
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
+    BLOCK = wp.constant(tile_size * tile_size)
+    BATCH = wp.constant(tile_size * tile_size)  # Gaussians per shared-memory batch: one per thread
+
+    @wp.func
+    def pair_backward(
+        q: wp.vec4, dx: float, dy: float, gauss: float, a_raw: float, a: float, alpha_max: float,
+        val: vecF, d: float, T: float, behind: vecF, behind_d: float,
+        gC: vecF, gD: float, gA: float, T_final: float,
+    ):
+        """One used Gaussian-pixel pair of the backward, walking back to front.
+
+        Returns T, behind, behind_d updated past this Gaussian and its gradients (colour and
+        features, depth, opacity, centre, sigma)."""
+        inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
+        T_in = T * inv_om  # transmittance in front of this Gaussian
+        w = a * T_in
+        g_val = w * gC
+        g_d = w * gD
+        # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
+        g_a = wp.dot(T_in * val - behind * inv_om, gC) + (T_in * d - behind_d * inv_om) * gD
+        g_a += gA * T_final * inv_om
+        g_o = float(0.0)
+        g_xy = wp.vec2()
+        g_s = wp.vec2()
+        if a_raw <= alpha_max:  # clamped: alpha does not depend on the Gaussian there
+            g_o = g_a * gauss
+            g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
+            g_xy = wp.vec2(g_q * dx * q[2], g_q * dy * q[3])
+            g_s = wp.vec2(g_q * dx * dx * q[2], g_q * dy * dy * q[3])  # d loss / d sigma
+        return T_in, behind + w * val, behind_d + w * d, g_val, g_d, g_o, g_xy, g_s
+
+    @wp.func
+    def write_pair_gradients(
+        used: int, g: int, want_appearance: int,
+        g_val: vecF, g_d: float, g_o: float, g_xy: wp.vec2, g_s: wp.vec2,
+        grad_xy: wp.array(dtype=wp.vec2), grad_sigma: wp.array(dtype=wp.vec2), grad_depth: wp.array(dtype=float),
+        grad_opacity: wp.array(dtype=float), grad_vals: wp.array(dtype=vecF),
+    ):
+        """Sum a Gaussian's gradients over the warp's lanes and let one lane add them.
+
+        Every lane of the warp calls it together (the collectives need them all)."""
+        if lane_any(used) == 0:
+            return
+        g_d = lane_sum(g_d)
+        g_xy = wp.vec2(lane_sum(g_xy[0]), lane_sum(g_xy[1]))
+        g_s = wp.vec2(lane_sum(g_s[0]), lane_sum(g_s[1]))
+        if want_appearance != 0:
+            g_o = lane_sum(g_o)
+            for ch in range(NUM_CHANNELS):
+                g_val[ch] = lane_sum(g_val[ch])
+        if lane_leader() != 0:
+            wp.atomic_add(grad_depth, g, g_d)
+            wp.atomic_add(grad_xy, g, g_xy)
+            wp.atomic_add(grad_sigma, g, g_s)
+            if want_appearance != 0:
+                wp.atomic_add(grad_opacity, g, g_o)
+                wp.atomic_add(grad_vals, g, g_val)
 
     @wp.kernel(module="unique")
     def rasterize_forward(
@@ -78,10 +160,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         end = tile_end[tile]
         last = start
         for k in range(start, end):
-            q = sorted_geometry[k]
-            dx = (fpx - q[0]) * q[2]
-            dy = (fpy - q[1]) * q[3]
-            a = wp.min(alpha_max, sorted_opacity[k] * wp.exp(-0.5 * (dx * dx + dy * dy)))
+            dx, dy, gauss, a_raw, a = pair_alpha(sorted_geometry[k], sorted_opacity[k], fpx, fpy, alpha_max)
             if a < min_alpha:
                 continue
             T_next = T * (1.0 - a)
@@ -128,8 +207,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         grad_vals: wp.array(dtype=vecF),
     ):
         # The lanes of a CUDA warp walk the same Gaussians in lockstep (no early exit: pixels
-        # outside the image or past their last Gaussian contribute zeros), sum their gradients
-        # with lane_sum and let one lane write them (kernels/lanes.py).
+        # outside the image or past their last Gaussian contribute zeros).
         tid = wp.tid()
         tile = tid // (TILE_SIZE * TILE_SIZE)
         p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
@@ -155,12 +233,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
         k = lane_max(last) - 1
         while k >= start:
             q = sorted_geometry[k]
-            s = wp.vec2(q[2], q[3])
-            dx = (fpx - q[0]) * s[0]
-            dy = (fpy - q[1]) * s[1]
-            gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
-            a_raw = sorted_opacity[k] * gauss
-            a = wp.min(alpha_max, a_raw)
+            dx, dy, gauss, a_raw, a = pair_alpha(q, sorted_opacity[k], fpx, fpy, alpha_max)
             used = k < last and a >= min_alpha
             g_val = vecF()
             g_d = float(0.0)
@@ -169,39 +242,161 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16):
             g_s = wp.vec2()
             g = sorted_ids[k]
             if used:
-                inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
-                T = T * inv_om  # transmittance in front of this Gaussian
-                w = a * T
-                val = values[g]
-                d = depth[g]
-                g_val = w * gC
-                g_d = w * gD
-                # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
-                g_a = wp.dot(T * val - behind * inv_om, gC) + (T * d - behind_d * inv_om) * gD
-                g_a += gA * T_final * inv_om
-                behind = behind + w * val
-                behind_d += w * d
-                if a_raw <= alpha_max:  # clamped: alpha does not depend on the Gaussian there
-                    g_o = g_a * gauss
-                    g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
-                    g_xy = wp.vec2(g_q * dx * s[0], g_q * dy * s[1])
-                    g_s = wp.vec2(g_q * dx * dx * s[0], g_q * dy * dy * s[1])  # d loss / d sigma
+                T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                    q, dx, dy, gauss, a_raw, a, alpha_max, values[g], depth[g], T, behind, behind_d,
+                    gC, gD, gA, T_final)
             k -= 1
-            if lane_any(int(used)) == 0:
-                continue
-            g_d = lane_sum(g_d)
-            g_xy = wp.vec2(lane_sum(g_xy[0]), lane_sum(g_xy[1]))
-            g_s = wp.vec2(lane_sum(g_s[0]), lane_sum(g_s[1]))
-            if want_appearance != 0:
-                g_o = lane_sum(g_o)
-                for ch in range(NUM_CHANNELS):
-                    g_val[ch] = lane_sum(g_val[ch])
-            if lane_leader() != 0:
-                wp.atomic_add(grad_depth, g, g_d)
-                wp.atomic_add(grad_xy, g, g_xy)
-                wp.atomic_add(grad_sigma, g, g_s)
-                if want_appearance != 0:
-                    wp.atomic_add(grad_opacity, g, g_o)
-                    wp.atomic_add(grad_vals, g, g_val)
+            write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                                 grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
 
+    @wp.kernel(module="unique")
+    def rasterize_forward_staged(
+        tile_start: wp.array(dtype=wp.int32),
+        tile_end: wp.array(dtype=wp.int32),
+        sorted_ids: wp.array(dtype=wp.int32),
+        sorted_geometry: wp.array(dtype=wp.vec4),
+        sorted_opacity: wp.array(dtype=float),
+        depth: wp.array(dtype=float),
+        values: wp.array(dtype=vecF),
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: float,
+        alpha_max: float,
+        t_eps: float,
+        out_values: wp.array(dtype=vecF),
+        out_depth: wp.array(dtype=float),
+        out_depth_sq: wp.array(dtype=float),
+        out_transmittance: wp.array(dtype=float),
+        out_last: wp.array(dtype=wp.int32),
+    ):
+        # Every thread of the block reaches every tile operation (a collective): pixels outside
+        # the image or already done keep loading batches with the others and skip their work.
+        tile, j = wp.tid()
+        p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
+        inside = p[0] < width and p[1] < height
+        fpx = float(p[0])
+        fpy = float(p[1])
+        T = float(1.0)
+        acc = vecF()
+        acc_d = float(0.0)
+        acc_d2 = float(0.0)
+        start = tile_start[tile]
+        end = tile_end[tile]
+        last = start
+        done = int(0)
+        if not inside:
+            done = 1
+        base = start
+        while base < end:
+            if wp.tile_sum(wp.tile(done))[0] == BLOCK:
+                break  # every pixel of the tile is done: the rest of its list is not read
+            geometry = wp.tile_load(sorted_geometry, shape=BATCH, offset=base, storage="shared")
+            opacity = wp.tile_load(sorted_opacity, shape=BATCH, offset=base, storage="shared")
+            ids = wp.tile_load(sorted_ids, shape=BATCH, offset=base, storage="shared")
+            # colour + features and depth gathered through the ids, once per block
+            batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            if done == 0:
+                for i in range(wp.min(BATCH, end - base)):
+                    dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
+                    if a < min_alpha:
+                        continue
+                    T_next = T * (1.0 - a)
+                    if T_next < t_eps:
+                        done = 1
+                        break
+                    w = a * T
+                    acc = acc + w * batch_values[i]
+                    d = batch_depth[i]
+                    acc_d += w * d
+                    acc_d2 += w * d * d
+                    T = T_next
+                    last = base + i + 1
+            base += BATCH
+        if inside:
+            pix = p[1] * width + p[0]
+            out_values[pix] = acc
+            out_depth[pix] = acc_d
+            out_depth_sq[pix] = acc_d2
+            out_transmittance[pix] = T
+            out_last[pix] = last
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def rasterize_backward_staged(
+        tile_start: wp.array(dtype=wp.int32),
+        sorted_ids: wp.array(dtype=wp.int32),
+        sorted_geometry: wp.array(dtype=wp.vec4),
+        sorted_opacity: wp.array(dtype=float),
+        depth: wp.array(dtype=float),
+        values: wp.array(dtype=vecF),
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: float,
+        alpha_max: float,
+        want_appearance: int,
+        out_transmittance: wp.array(dtype=float),
+        out_last: wp.array(dtype=wp.int32),
+        grad_values: wp.array(dtype=vecF),
+        grad_depth_img: wp.array(dtype=float),
+        grad_alpha_img: wp.array(dtype=float),
+        grad_xy: wp.array(dtype=wp.vec2),
+        grad_sigma: wp.array(dtype=wp.vec2),
+        grad_depth: wp.array(dtype=float),
+        grad_opacity: wp.array(dtype=float),
+        grad_vals: wp.array(dtype=vecF),
+    ):
+        # The block walks back from the last Gaussian any of its pixels used, BATCH at a time
+        # through shared memory; every thread takes every step (collectives: tile loads, lanes).
+        tile, j = wp.tid()
+        p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
+        inside = p[0] < width and p[1] < height
+        start = tile_start[tile]
+        pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
+        fpx = float(p[0])
+        fpy = float(p[1])
+        T_final = float(1.0)
+        gC = vecF()
+        gD = float(0.0)
+        gA = float(0.0)
+        last = start
+        if inside:
+            T_final = out_transmittance[pix]
+            gC = grad_values[pix]
+            gD = grad_depth_img[pix]
+            gA = grad_alpha_img[pix]
+            last = out_last[pix]
+        T = T_final
+        behind = vecF()
+        behind_d = float(0.0)
+        hi = wp.tile_max(wp.tile(last))[0]
+        while hi > start:
+            lo = wp.max(start, hi - BATCH)
+            geometry = wp.tile_load(sorted_geometry, shape=BATCH, offset=lo, storage="shared")
+            opacity = wp.tile_load(sorted_opacity, shape=BATCH, offset=lo, storage="shared")
+            ids = wp.tile_load(sorted_ids, shape=BATCH, offset=lo, storage="shared")
+            # colour + features and depth gathered through the ids, once per block
+            batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            for i in range(hi - lo - 1, -1, -1):
+                q = geometry[i]
+                dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
+                used = lo + i < last and a >= min_alpha
+                g_val = vecF()
+                g_d = float(0.0)
+                g_o = float(0.0)
+                g_xy = wp.vec2()
+                g_s = wp.vec2()
+                g = ids[i]
+                if used:
+                    T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                        q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], batch_depth[i], T, behind, behind_d,
+                        gC, gD, gA, T_final)
+                write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                                     grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+            hi = lo
+
+    if staged:
+        return vecF, rasterize_forward_staged, rasterize_backward_staged
     return vecF, rasterize_forward, rasterize_backward

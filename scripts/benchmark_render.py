@@ -28,6 +28,7 @@ import warp as wp  # noqa: E402
 from stamics_warp.camera import Intrinsics  # noqa: E402
 from stamics_warp.render import RenderSettings, render  # noqa: E402
 
+KERNELS = {"default": None, "staged": True, "per-pixel": False}  # RenderSettings.staged
 RESOLUTIONS = {"640x480": Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480),
                "1200x680": Intrinsics(600.0, 600.0, 599.5, 339.5, 1200, 680)}
 
@@ -110,6 +111,9 @@ def main() -> None:
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization where importable")
     ap.add_argument("--tiles", nargs="*", type=int, default=[0],
                     help="tile sizes to time (0: the device default, 16 on CUDA and 4 on the CPU)")
+    ap.add_argument("--kernels", nargs="*", choices=list(KERNELS), default=["default"],
+                    help="compositing kernels to time: staged (shared memory, CUDA's default), per-pixel "
+                         "(the CPU's), default (the device's)")
     args = ap.parse_args()
     wp.init()
     devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() and wp.is_cuda_available() else []))
@@ -119,15 +123,21 @@ def main() -> None:
         repeats = args.repeats or (20 if device.startswith("cuda") else 2)
         for res in args.resolutions:
             K = RESOLUTIONS[res]
-            for n, tile in itertools.product(args.counts, args.tiles):
-                if tile == args.tiles[0]:
+            for n, tile, kernels in itertools.product(args.counts, args.tiles, args.kernels):
+                if KERNELS[kernels] and not device.startswith("cuda"):
+                    print(f"skipping staged kernels on {device}: they are CUDA's (Warp's CPU blocks are experimental)")
+                    continue
+                first = tile == args.tiles[0] and kernels == args.kernels[0]
+                if first:
                     scene = make_scene(n, K, device)
-                settings = RenderSettings(check_inputs=False, tile_size=tile or None)  # as inside the SLAM loops
+                # inputs unchecked, as inside the SLAM loops
+                settings = RenderSettings(check_inputs=False, tile_size=tile or None, staged=KERNELS[kernels])
                 f = time_ms(lambda: ours(scene, K, settings, False), device, repeats)
                 fb = time_ms(lambda: ours(scene, K, settings, True), device, repeats)
-                row = [name, res, f"{n:,}", str(settings.tile_for(device)), f"{f:.2f}", f"{fb:.2f}",
+                kind = "staged" if settings.staged_for(device) else "per-pixel"
+                row = [name, res, f"{n:,}", str(settings.tile_for(device)), kind, f"{f:.2f}", f"{fb:.2f}",
                        f"{peak_memory_mb(device):.0f}"]
-                if args.gsplat and device.startswith("cuda") and tile == args.tiles[0]:
+                if args.gsplat and device.startswith("cuda") and first:
                     try:
                         gf = time_ms(lambda: gsplat_fn(scene, K, False), device, repeats)
                         gfb = time_ms(lambda: gsplat_fn(scene, K, True), device, repeats)
@@ -136,7 +146,7 @@ def main() -> None:
                         row += [f"n/a ({type(exc).__name__})", ""]
                 rows.append(row)
                 print(" | ".join(row), flush=True)
-    header = ["device", "resolution", "Gaussians", "tile", "forward ms", "fwd+bwd ms", "peak MB"]
+    header = ["device", "resolution", "Gaussians", "tile", "kernels", "forward ms", "fwd+bwd ms", "peak MB"]
     if args.gsplat:
         header += ["gsplat fwd ms", "gsplat fwd+bwd ms"]
     print()

@@ -215,10 +215,14 @@ class RenderConfig:
             CPU). On CUDA a tile must fill whole warps: 8, 16, 24 or 32.
         screen_dilation: px^2 added to every screen-space variance (RenderSettings; 0.3 in
             SplaTAM's rasterizer, 0 draws the Gaussians as they are).
+        staged: composite through shared memory (RenderSettings.staged); null picks it on CUDA
+            and the per-pixel kernels on the CPU. false on CUDA is the per-pixel path, for
+            comparisons.
     """
 
     tile_size: int | None = None
     screen_dilation: float = 0.0
+    staged: bool | None = None
 
     def __post_init__(self):
         self.settings()  # RenderSettings checks the values
@@ -227,7 +231,8 @@ class RenderConfig:
         """The RenderSettings these describe (inputs unchecked by default: the loops check once)."""
         from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
 
-        return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation)
+        return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation,
+                              staged=self.staged)
 
 
 @dataclass

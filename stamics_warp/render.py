@@ -41,6 +41,10 @@ class RenderSettings:
         tile_size: tile edge in pixels; None picks 16 on CUDA (one thread block per tile) and 4
             on the CPU, where Warp runs a launch on one thread and shorter per-tile lists win.
             On CUDA a tile must fill whole 32-thread warps (8, 16, 24 or 32).
+        staged: composite with the shared-memory kernels (kernels/rasterize.py: the block loads
+            each batch of the tile's Gaussians once for all its pixels); None picks them on CUDA
+            and the per-pixel kernels on the CPU, where they need ``wp.config.enable_cpu_blocks``
+            (Warp's experimental CPU thread blocks, which the tests use to check them).
     """
 
     near: float = 0.01
@@ -50,6 +54,7 @@ class RenderSettings:
     screen_dilation: float = 0.0
     check_inputs: bool = True
     tile_size: int | None = None
+    staged: bool | None = None
 
     def __post_init__(self):
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:
@@ -65,6 +70,15 @@ class RenderSettings:
                                  f"of 32: 8, 16, 24 or 32), got {self.tile_size}")
             return self.tile_size
         return 16 if device.startswith("cuda") else 4
+
+    def staged_for(self, device: str) -> bool:
+        on_cuda = device.startswith("cuda")
+        if self.staged is None:
+            return on_cuda
+        if self.staged and not on_cuda and not wp.config.enable_cpu_blocks:
+            raise ValueError("RenderSettings.staged=True on the CPU needs wp.config.enable_cpu_blocks = True "
+                             "(set before the kernels are first built), or staged=None/False")
+        return self.staged
 
 
 @dataclass
@@ -127,6 +141,7 @@ class RasterState:
         self.num_channels = num_channels
         self.device = device
         self.tile = settings.tile_for(device)
+        self.staged = settings.staged_for(device)
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
         self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
@@ -247,7 +262,7 @@ def raster_forward(
     sync); with one, by its capacity (see ``IntersectionBudget``)."""
     device = str(means.device)
     st = RasterState(intrinsics, settings, values.dtype._length_, device)
-    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile)
+    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile, st.staged)
     st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
     n = means.shape[0]
     K = intrinsics
@@ -315,14 +330,25 @@ def raster_forward(
     st.out_depth_sq = _array(pool, "out_depth_sq", p, float, device, zero=False)
     st.out_transmittance = _array(pool, "out_transmittance", p, float, device, zero=False)
     st.out_last = _array(pool, "out_last", p, wp.int32, device, zero=False)
-    wp.launch(
-        fwd, dim=num_tiles * st.tile * st.tile,
+    _launch_raster(
+        st, fwd,
         inputs=[st.tile_start, st.tile_end, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, values,
                 K.width, K.height, st.tiles_x, settings.min_alpha, settings.alpha_max, settings.t_eps],
         outputs=[st.out_values, st.out_depth, st.out_depth_sq, st.out_transmittance, st.out_last],
-        device=device, block_dim=st.tile * st.tile, record_tape=False,
     )
     return st
+
+
+def _launch_raster(st: RasterState, kernel, inputs: list, outputs: list) -> None:
+    """Launch a compositing kernel over every tile: one block per tile, one thread per pixel."""
+    num_tiles = st.tiles_x * st.tiles_y
+    block = st.tile * st.tile
+    if st.staged:
+        wp.launch_tiled(kernel, dim=[num_tiles], inputs=inputs, outputs=outputs, device=st.device,
+                        block_dim=block, record_tape=False)
+    else:
+        wp.launch(kernel, dim=num_tiles * block, inputs=inputs, outputs=outputs, device=st.device,
+                  block_dim=block, record_tape=False)
 
 
 def raster_backward(
@@ -339,7 +365,7 @@ def raster_backward(
     feature and opacity gradients at zero (tracking needs only geometry) and skips their work.
     """
     device = st.device
-    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile)
+    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged)
     n = st.means.shape[0]
     K = st.intrinsics
     drawn = n > 0 and st.capacity > 0
@@ -360,14 +386,12 @@ def raster_backward(
     g_depth = _array(pool, "grad_depth", n, float, device, zero=True)
     g_opacity = _array(pool, "grad_opacity", n, float, device, zero=True)
     pose_partial = _array(pool, "pose_partial", int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device, zero=True)
-    num_tiles = st.tiles_x * st.tiles_y
-    wp.launch(
-        bwd, dim=num_tiles * st.tile * st.tile,
+    _launch_raster(
+        st, bwd,
         inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
                 int(want_appearance), st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
-        device=device, block_dim=st.tile * st.tile, record_tape=False,
     )
     wp.launch(
         project_gaussians_backward, dim=n,

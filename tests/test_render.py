@@ -262,6 +262,52 @@ def _weighted_sum(depth: wp.array(dtype=float), alpha: wp.array(dtype=float), va
     wp.atomic_add(out, 0, w[i] * (depth[i] + alpha[i] + values[i][3]))
 
 
+# ------------------------------------------------------------------------------------ staged kernels
+@pytest.fixture
+def cpu_blocks():
+    """Warp's (experimental) CPU thread blocks, under which the staged kernels, CUDA's default,
+    run on the CPU too: the machines without a GPU check their shared-memory batches here."""
+    if not hasattr(wp.config, "enable_cpu_blocks"):
+        pytest.skip("this Warp has no CPU thread blocks")
+    before = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = before
+
+
+@pytest.mark.parametrize("tile", [8, 16])
+def test_staged_kernels_match_reference(cpu_blocks, tile):
+    """Shared-memory batches of tile^2 Gaussians: 300 Gaussians span several batches per tile;
+    the saturated stack ends whole blocks early; gradients against the float64 reference."""
+    staged = RenderSettings(tile_size=tile, staged=True)
+    assert_forward_matches(random_scene(0, n=300), torch.eye(4), staged)
+    s = random_scene(3, n=120)
+    s["opacity_logits"][:60] = 12.0
+    s["means"][:60, :2] *= 0.1
+    out = assert_forward_matches(s, torch.eye(4), staged)
+    assert out.silhouette.max() > 0.999
+    for seed in (0, 5):
+        params, loss = _params(seed), _loss_fn(seed, 2)
+        if seed == 5:  # clamped alphas and terminated pixels in the backward
+            params["opacity_logits"][:25] = 8.0
+            params["means"][:25, :2] *= 0.2
+        settings = RenderSettings(min_alpha=1e-7, tile_size=tile, staged=True)
+        _, g_warp = _evaluate(render, params, loss, torch.float32, settings=settings)
+        _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
+        for name in PARAMS:
+            scale = g_ref[name].abs().max().item() + 1e-12
+            err = (g_warp[name] - g_ref[name]).abs().max().item()
+            assert err <= 2e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+
+
+def test_staged_kernels_on_cpu_need_cpu_blocks():
+    if getattr(wp.config, "enable_cpu_blocks", False):
+        pytest.skip("CPU thread blocks are on in this process")
+    with pytest.raises(ValueError, match="enable_cpu_blocks"):
+        render(**_good(), settings=RenderSettings(staged=True))
+    assert RenderSettings().staged_for("cpu") is False and RenderSettings().staged_for("cuda:0") is True
+
+
 # ------------------------------------------------------------------------------------ bad input
 def _good():
     return dict(random_scene(0, n=5), w2c=torch.eye(4), intrinsics=K)
@@ -313,6 +359,27 @@ def test_cuda_matches_cpu():
     gpu = render(**{k: v.cuda() for k, v in s.items()}, w2c=torch.eye(4).cuda(), intrinsics=K)
     for name in FIELDS:
         assert torch.allclose(getattr(cpu, name), getattr(gpu, name).cpu(), atol=1e-5), name
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+def test_cuda_staged_matches_per_pixel():
+    """CUDA's two kernel forms (shared-memory batches, the default, and per pixel) agree."""
+    params, loss = _params(6), _loss_fn(6, 2)
+    params = {k: v.cuda() for k, v in params.items()}
+    results = {}
+    for staged in (True, False):
+        settings = RenderSettings(min_alpha=1e-7, staged=staged)
+        ps = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+        w2c = pose_matrix(ps["quat"], ps["trans"])
+        out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, settings)
+        cpu_out = type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])
+        loss(cpu_out).backward()
+        results[staged] = (cpu_out, {k: v.grad.cpu() for k, v in ps.items()})
+    for name in FIELDS:
+        assert torch.allclose(getattr(results[True][0], name), getattr(results[False][0], name), atol=1e-5), name
+    for name in PARAMS:
+        a, b = results[True][1][name], results[False][1][name]
+        assert (a - b).abs().max() <= 1e-4 * (b.abs().max() + 1e-12), name
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
