@@ -75,7 +75,7 @@ class RenderSettings:
         on_cuda = device.startswith("cuda")
         if self.staged is None:
             return on_cuda
-        if self.staged and not on_cuda and not wp.config.enable_cpu_blocks:
+        if self.staged and not on_cuda and not getattr(wp.config, "enable_cpu_blocks", False):
             raise ValueError("RenderSettings.staged=True on the CPU needs wp.config.enable_cpu_blocks = True "
                              "(set before the kernels are first built), or staged=None/False")
         return self.staged
