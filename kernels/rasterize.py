@@ -120,6 +120,39 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                 wp.atomic_add(grad_opacity, g, g_o)
                 wp.atomic_add(grad_vals, g, g_val)
 
+    @wp.func
+    def store_pixel(
+        pix: int, acc: vecF, acc_d: float, acc_d2: float, T: float, last: int,
+        out_values: wp.array(dtype=vecF), out_depth: wp.array(dtype=float), out_depth_sq: wp.array(dtype=float),
+        out_transmittance: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
+    ):
+        """The forward's results of one pixel."""
+        out_values[pix] = acc
+        out_depth[pix] = acc_d
+        out_depth_sq[pix] = acc_d2
+        out_transmittance[pix] = T
+        out_last[pix] = last
+
+    @wp.func
+    def load_pixel_gradients(
+        inside: bool, pix: int, start: int, out_transmittance: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
+        grad_values: wp.array(dtype=vecF), grad_depth_img: wp.array(dtype=float), grad_alpha_img: wp.array(dtype=float),
+    ):
+        """What the backward starts a pixel from: final T, one past its last Gaussian, and the
+        loss gradients of its colour + features, depth and silhouette (nothing outside the image)."""
+        T_final = float(1.0)
+        last = start
+        gC = vecF()
+        gD = float(0.0)
+        gA = float(0.0)
+        if inside:
+            T_final = out_transmittance[pix]
+            last = out_last[pix]
+            gC = grad_values[pix]
+            gD = grad_depth_img[pix]
+            gA = grad_alpha_img[pix]
+        return T_final, last, gC, gD, gA
+
     @wp.kernel(module="unique")
     def rasterize_forward(
         tile_start: wp.array(dtype=wp.int32),  # [tiles]
@@ -174,11 +207,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             acc_d2 += w * d * d
             T = T_next
             last = k + 1
-        out_values[pix] = acc
-        out_depth[pix] = acc_d
-        out_depth_sq[pix] = acc_d2
-        out_transmittance[pix] = T
-        out_last[pix] = last
+        store_pixel(pix, acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq, out_transmittance, out_last)
 
     @wp.kernel(module="unique", enable_backward=False)
     def rasterize_backward(
@@ -216,17 +245,8 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
         fpx = float(p[0])
         fpy = float(p[1])
-        T_final = float(1.0)
-        gC = vecF()
-        gD = float(0.0)
-        gA = float(0.0)
-        last = start
-        if inside:
-            T_final = out_transmittance[pix]
-            gC = grad_values[pix]
-            gD = grad_depth_img[pix]
-            gA = grad_alpha_img[pix]
-            last = out_last[pix]
+        T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
+                                                         grad_depth_img, grad_alpha_img)
         T = T_final
         behind = vecF()  # sum over later Gaussians of w_j c_j
         behind_d = float(0.0)
@@ -315,12 +335,8 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                     last = base + i + 1
             base += BATCH
         if inside:
-            pix = p[1] * width + p[0]
-            out_values[pix] = acc
-            out_depth[pix] = acc_d
-            out_depth_sq[pix] = acc_d2
-            out_transmittance[pix] = T
-            out_last[pix] = last
+            store_pixel(p[1] * width + p[0], acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq,
+                        out_transmittance, out_last)
 
     @wp.kernel(module="unique", enable_backward=False)
     def rasterize_backward_staged(
@@ -356,17 +372,8 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
         fpx = float(p[0])
         fpy = float(p[1])
-        T_final = float(1.0)
-        gC = vecF()
-        gD = float(0.0)
-        gA = float(0.0)
-        last = start
-        if inside:
-            T_final = out_transmittance[pix]
-            gC = grad_values[pix]
-            gD = grad_depth_img[pix]
-            gA = grad_alpha_img[pix]
-            last = out_last[pix]
+        T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
+                                                         grad_depth_img, grad_alpha_img)
         T = T_final
         behind = vecF()
         behind_d = float(0.0)
