@@ -53,13 +53,19 @@ def pair_alpha(q: wp.vec4, opacity: float, fpx: float, fpy: float, alpha_max: fl
 
 
 @functools.lru_cache(maxsize=None)
+def value_vector(num_channels: int):
+    """The Warp vector type of colour + features (3 + C floats), one per channel count."""
+    return wp.types.vector(length=num_channels, dtype=wp.float32)
+
+
+@functools.lru_cache(maxsize=None)
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
 
     ``staged`` builds the shared-memory form, launched with ``wp.launch_tiled(kernel,
     dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
     ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``."""
-    vecF = wp.types.vector(length=num_channels, dtype=wp.float32)
+    vecF = value_vector(num_channels)
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
     BLOCK = wp.constant(tile_size * tile_size)

@@ -20,7 +20,7 @@ from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
 from stamics_warp.kernels.binning import emit_tile_keys, gather_sorted_gaussians, pad_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
-from stamics_warp.kernels.rasterize import make_rasterize_kernels
+from stamics_warp.kernels.rasterize import make_rasterize_kernels, value_vector
 
 
 
@@ -464,7 +464,7 @@ class RasterizeFunction(torch.autograd.Function):
     def forward(ctx, means, log_radii, opacity_logits, values, w2c, intrinsics, settings, budget):
         n, f = values.shape
         device = warp_device(means.device)
-        vecF, _, _ = make_rasterize_kernels(f)
+        vecF = value_vector(f)
         with wp.ScopedDevice(device):
             st = raster_forward(
                 wp.from_torch(means.detach().contiguous(), dtype=wp.vec3),
@@ -487,7 +487,7 @@ class RasterizeFunction(torch.autograd.Function):
     def backward(ctx, g_img, g_depth, g_alpha, _g_depth_sq):
         st: RasterState = ctx.state
         f = st.num_channels
-        vecF, _, _ = make_rasterize_kernels(f)
+        vecF = value_vector(f)
         p = st.intrinsics.width * st.intrinsics.height
         dev = g_img.device if g_img is not None else (g_depth.device if g_depth is not None else g_alpha.device)
 

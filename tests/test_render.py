@@ -9,7 +9,7 @@ import torch
 import warp as wp
 
 from stamics_warp.camera import Intrinsics, pose_matrix
-from stamics_warp.kernels.rasterize import make_rasterize_kernels
+from stamics_warp.kernels.rasterize import value_vector
 from stamics_warp.render import IntersectionBudget, RenderSettings, rasterize_warp, render
 from stamics_warp.render_reference import render_reference
 
@@ -223,7 +223,7 @@ def test_gradients_with_saturated_and_terminated_pixels():
 def test_tape_front_matches_torch_front():
     """A Warp-native caller gets the same gradients through wp.Tape as torch autograd gives."""
     s = random_scene(7, n=40, c=1)
-    vec, _, _ = make_rasterize_kernels(4)
+    vec = value_vector(4)
     arrays = {
         "means": wp.array(s["means"].numpy(), dtype=wp.vec3, requires_grad=True),
         "log_radii": wp.array(s["log_radii"].numpy(), dtype=float, requires_grad=True),
