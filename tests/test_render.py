@@ -122,6 +122,17 @@ def _evaluate(renderer, params: dict, loss, dtype, settings=GRAD_SETTINGS, grad=
     return value.item(), {k: (v.grad if v.grad is not None else torch.zeros_like(v)).double() for k, v in ps.items()}
 
 
+def assert_gradients_match(got: dict, want: dict, rel: float) -> None:
+    """Every input's gradient within ``rel`` of the largest entry of the reference's (float32
+    kernels against a float64 reference); inputs with no entries (C = 0 features) are skipped."""
+    for name in PARAMS:
+        if want[name].numel() == 0:
+            continue
+        scale = want[name].abs().max().item() + 1e-12
+        err = (got[name].double().cpu() - want[name]).abs().max().item()
+        assert err <= rel * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+
+
 def _params(seed: int, c: int = 2) -> dict:
     p = random_scene(seed, n=50, c=c, spread=0.4)
     p["log_radii"] = p["log_radii"] + 0.5  # larger screen footprints: more pixels per Gaussian
@@ -136,11 +147,7 @@ def test_gradients_match_reference_autograd(seed, tile):
     params, loss = _params(seed), _loss_fn(seed, 2)
     _, g_warp = _evaluate(render, params, loss, torch.float32, settings=RenderSettings(min_alpha=1e-7, tile_size=tile))
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
-    for name in PARAMS:
-        scale = g_ref[name].abs().max().item() + 1e-12
-        err = (g_warp[name] - g_ref[name]).abs().max().item()
-        # float32 kernels against a float64 reference: 1e-4 of the largest gradient entry
-        assert err <= 1e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+    assert_gradients_match(g_warp, g_ref, 1e-4)
 
 
 @pytest.mark.parametrize("dilation", [0.3, 2.0])
@@ -153,10 +160,7 @@ def test_screen_dilation_forward_and_gradients_match_reference(dilation):
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64, settings=settings)
     _, g_plain = _evaluate(render_reference, params, loss, torch.float64)
     assert (g_ref["log_radii"] - g_plain["log_radii"]).abs().max() > 1e-3  # the dilation matters here
-    for name in PARAMS:
-        scale = g_ref[name].abs().max().item() + 1e-12
-        err = (g_warp[name] - g_ref[name]).abs().max().item()
-        assert err <= 1e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+    assert_gradients_match(g_warp, g_ref, 1e-4)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -213,11 +217,7 @@ def test_gradients_with_saturated_and_terminated_pixels():
     loss = _loss_fn(5, 0)
     _, g_warp = _evaluate(render, params, loss, torch.float32)
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
-    for name in PARAMS:
-        if g_ref[name].numel() == 0:
-            continue  # C = 0: no feature channels
-        scale = g_ref[name].abs().max().item() + 1e-12
-        assert (g_warp[name] - g_ref[name]).abs().max().item() <= 2e-4 * scale, name
+    assert_gradients_match(g_warp, g_ref, 2e-4)  # C = 0: the feature gradient has no entries
 
 
 def test_tape_front_matches_torch_front():
@@ -294,10 +294,7 @@ def test_staged_kernels_match_reference(cpu_blocks, tile):
         settings = RenderSettings(min_alpha=1e-7, tile_size=tile, staged=True)
         _, g_warp = _evaluate(render, params, loss, torch.float32, settings=settings)
         _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
-        for name in PARAMS:
-            scale = g_ref[name].abs().max().item() + 1e-12
-            err = (g_warp[name] - g_ref[name]).abs().max().item()
-            assert err <= 2e-4 * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
+        assert_gradients_match(g_warp, g_ref, 2e-4)
 
 
 def test_staged_kernels_on_cpu_need_cpu_blocks():
@@ -394,10 +391,7 @@ def test_cuda_gradients_match_reference(seed):
     cpu_out = type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])
     value = loss(cpu_out)
     value.backward()
-    for name in PARAMS:
-        got = ps[name].grad.double().cpu()
-        scale = g_ref[name].abs().max().item() + 1e-12
-        assert (got - g_ref[name]).abs().max().item() <= 2e-4 * scale, name
+    assert_gradients_match({name: ps[name].grad for name in PARAMS}, g_ref, 2e-4)
 
 
 # ------------------------------------------------------------------------------------ budgets
