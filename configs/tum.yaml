@@ -18,6 +18,10 @@ tracking:
   # Twice SplaTAM's 0.5: colour carries fr1_rpy's fast rotations, where depth alone misleads;
   # ATE RMSE 2.90 against 3.21 cm (H100, undistorted, measured; CPU 160x120: 2.67 against 2.76).
   color_weight: 1.0
+  # Depth residuals weighted by (median depth / depth)^3: the Kinect's depth noise grows with
+  # distance (quadratically by its disparity model). H100, one call: ATE RMSE 2.57 cm without,
+  # exponent 1 2.31, 2 2.17 / 2.18, 3 1.97 / 1.98, 4 1.89, 5 2.07 (docs/benchmarks.md).
+  depth_noise_exponent: 3.0
   # Coarse to fine: up to 30 iterations at 320x240 first, for fr1_rpy's fast rotations: ATE RMSE
   # 2.79 / 2.80 cm against 2.89 / 2.91 without (H100, two calls); 0.79 against 0.68 s/frame in one call.
   coarse_iters: 30

@@ -2,8 +2,9 @@
 s_p = max(S_p, s_min) and sums over pixels p. The backward kernels write the gradient of sum_p e_p
 times an upstream scalar read on the device.
 
-Tracking (stamics_warp.tracking.tracking_loss is the definition), m the pixel mask:
-    e_p = m_p (w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|)
+Tracking (stamics_warp.tracking.tracking_loss is the definition), a_p and b_p the pixel's
+weights of the depth and the colour term (0 outside the tracking mask):
+    e_p = a_p |D_p / s_p - D_obs_p| + b_p sum_c |C_pc / s_p - C_obs_pc|
 Mapping, the L1 and coverage terms of stamics_warp.mapping.mapping_loss, v the valid-depth
 pixels, n_v their number (read on the device), P the pixel count:
     e_p = v_p (w_d |D_p / s_p - D_obs_p| + w_s (1 - S_p)) / n_v + w_c sum_c |C_pc - C_obs_pc| / (3 P)
@@ -28,22 +29,21 @@ def tracking_l1_forward(
     silhouette: wp.array(dtype=float),  # [P]
     rgb: wp.array2d(dtype=float),  # [P, 3]
     depth_obs: wp.array(dtype=float),  # [P]
-    mask: wp.array(dtype=float),  # [P] 0 or 1
-    w_depth: float,
-    w_color: float,
+    weights: wp.array2d(dtype=float),  # [P, 2] of the depth term, of the colour term
     s_min: float,
     loss: wp.array(dtype=float),  # [P]
 ):
     p = wp.tid()
-    m = mask[p]
-    if m == 0.0:
+    a = weights[p, 0]
+    b = weights[p, 1]
+    if a == 0.0 and b == 0.0:
         loss[p] = 0.0
         return
     inv = 1.0 / wp.max(silhouette[p], s_min)
-    e = w_depth * wp.abs(depth[p] * inv - depth_obs[p])
+    e = a * wp.abs(depth[p] * inv - depth_obs[p])
     for c in range(3):
-        e += w_color * wp.abs(color[p, c] * inv - rgb[p, c])
-    loss[p] = m * e
+        e += b * wp.abs(color[p, c] * inv - rgb[p, c])
+    loss[p] = e
 
 
 @wp.kernel
@@ -53,9 +53,7 @@ def tracking_l1_backward(
     silhouette: wp.array(dtype=float),
     rgb: wp.array2d(dtype=float),
     depth_obs: wp.array(dtype=float),
-    mask: wp.array(dtype=float),
-    w_depth: float,
-    w_color: float,
+    weights: wp.array2d(dtype=float),
     s_min: float,
     grad_out: wp.array(dtype=float),  # [1] d total / d sum_p e_p
     grad_color: wp.array2d(dtype=float),  # [P, 3]
@@ -63,14 +61,14 @@ def tracking_l1_backward(
     grad_silhouette: wp.array(dtype=float),  # [P]
 ):
     p = wp.tid()
-    g = grad_out[0] * mask[p]
+    g = grad_out[0]
     s = silhouette[p]
     inv = 1.0 / wp.max(s, s_min)
-    kd = g * w_depth * sign_of(depth[p] * inv - depth_obs[p])
+    kd = g * weights[p, 0] * sign_of(depth[p] * inv - depth_obs[p])
     grad_depth[p] = kd * inv
     d_inv = kd * depth[p]  # d e / d inv, summed below over depth and colour
     for c in range(3):
-        kc = g * w_color * sign_of(color[p, c] * inv - rgb[p, c])
+        kc = g * weights[p, 1] * sign_of(color[p, c] * inv - rgb[p, c])
         grad_color[p, c] = kc * inv
         d_inv += kc * color[p, c]
     # inv = 1 / max(s, s_min): d inv / d s = -inv^2 above the floor, 0 below it

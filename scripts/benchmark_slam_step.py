@@ -40,7 +40,7 @@ def main() -> None:
     from stamics_warp.mapping import initial_map, map_frames, mapping_loss
     from stamics_warp.render import IntersectionBudget, render
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
-    from stamics_warp.tracking import quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask
+    from stamics_warp.tracking import quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask, tracking_weights
 
     cfg = load_config(args.cfg, [f"device={args.device}", *args.set])
     device = choose_device(cfg.device)
@@ -100,15 +100,15 @@ def main() -> None:
     q, t = quat_trans_from_w2c(torch.eye(4, device=device))
     q.requires_grad_(True)
     t.requires_grad_(True)
-    mask: list = []
+    weights: list = []
 
     def track_render(budget=None):
         return render(*frozen.values(), pose_matrix(q, t), K, settings, budget)
 
     def track_loss(out):
-        if not mask:
-            mask.append(tracking_mask(out, depth, cfg.tracking))
-        return tracking_loss(out, rgb, depth, cfg.tracking, mask[0])
+        if not weights:
+            weights.append(tracking_weights(tracking_mask(out, depth, cfg.tracking), depth, cfg.tracking))
+        return tracking_loss(out, rgb, depth, cfg.tracking, weights[0])
 
     track_opt = torch.optim.Adam([q, t], lr=1e-3)
     rows = [("tracking", time_phases(track_render, track_loss, track_opt))]

@@ -84,6 +84,9 @@ class TrackingConfig:
         iters: largest number of iterations per frame.
         lr_rotation, lr_translation: Adam learning rates of the quaternion and translation.
         depth_weight, color_weight: loss weights (L1, summed over pixels).
+        depth_noise_exponent: depth residuals are weighted by (median depth / depth)^this, the
+            inverse of a sensor noise that grows with distance to this power (structured light: 2);
+            0 weights all alike.
         silhouette_threshold: only pixels this well covered by the map enter the loss (depth and
             colour are compared after dividing by the silhouette, so 0.9 suffices; SplaTAM
             compares raw sums at 0.99).
@@ -119,6 +122,7 @@ class TrackingConfig:
     lr_translation: float = 2e-3
     depth_weight: float = 1.0
     color_weight: float = 0.5
+    depth_noise_exponent: float = 0.0
     silhouette_threshold: float = 0.9
     outlier_factor: float = 0.0
     early_stop_patience: int = 20
@@ -138,6 +142,8 @@ class TrackingConfig:
             raise ValueError(f"iters must be >= 1, got {self.iters}")
         if self.check_every < 1:
             raise ValueError(f"check_every must be >= 1, got {self.check_every}")
+        if self.depth_noise_exponent < 0:
+            raise ValueError(f"depth_noise_exponent must be >= 0, got {self.depth_noise_exponent}")
         if self.coarse_iters < 0:
             raise ValueError(f"coarse_iters must be >= 0, got {self.coarse_iters}")
         if self.coarse_factor < 2:

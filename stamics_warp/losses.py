@@ -139,10 +139,11 @@ class _PixelL1(torch.autograd.Function):
 
 def _check_pixel_inputs(depth: torch.Tensor, **tensors: torch.Tensor) -> None:
     """ValueError unless ``depth`` is [H, W] and each of ``tensors`` ("color" and "rgb" [H, W, 3],
-    the others [H, W]) matches it in shape and device; renders must be float32."""
+    "weights" [H, W, 2], the others [H, W]) matches it in shape and device; renders must be float32."""
     h, w = depth.shape[-2:] if depth.ndim == 2 else (-1, -1)
+    channels = {"color": 3, "rgb": 3, "weights": 2}
     for name, t in (("depth", depth), *tensors.items()):
-        shape = (h, w, 3) if name in ("color", "rgb") else (h, w)
+        shape = (h, w, channels[name]) if name in channels else (h, w)
         if tuple(t.shape) != shape:
             raise ValueError(f"{name} must have shape {list(shape)} (depth is [H, W]), got {list(t.shape)}")
         if t.device != depth.device:
@@ -153,23 +154,23 @@ def _check_pixel_inputs(depth: torch.Tensor, **tensors: torch.Tensor) -> None:
 
 
 def fused_tracking_loss(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,
-                        depth_obs: torch.Tensor, mask: torch.Tensor, depth_weight: float, color_weight: float,
-                        silhouette_floor: float = 1e-3) -> torch.Tensor:
-    """sum over ``mask`` of depth_weight |D / s - D_obs| + color_weight sum_c |C / s - C_obs|, with
-    s = max(silhouette, silhouette_floor); differentiable in colour, depth and silhouette.
+                        depth_obs: torch.Tensor, weights: torch.Tensor, silhouette_floor: float = 1e-3) -> torch.Tensor:
+    """sum over pixels of a |D / s - D_obs| + b sum_c |C / s - C_obs|, with (a, b) the pixel's
+    ``weights`` and s = max(silhouette, silhouette_floor); differentiable in colour, depth and
+    silhouette.
 
     Args:
         color: [H, W, 3] rendered; depth, silhouette: [H, W] rendered (depth the raw sum).
-        rgb: [H, W, 3] observed; depth_obs: [H, W] observed; mask: [H, W] (bool or 0/1).
+        rgb: [H, W, 3] observed; depth_obs: [H, W] observed.
+        weights: [H, W, 2] weights of the depth and the colour term (0 leaves a pixel out).
     Returns:
         0-dim tensor.
     Raises:
         ValueError: on mismatched shapes, devices or non-float32 renders.
     """
-    _check_pixel_inputs(depth, color=color, silhouette=silhouette, rgb=rgb, depth_obs=depth_obs, mask=mask)
-    return _PixelL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), mask.float().reshape(-1),
-                          (tracking_l1_forward, tracking_l1_backward),
-                          (float(depth_weight), float(color_weight), float(silhouette_floor)))
+    _check_pixel_inputs(depth, color=color, silhouette=silhouette, rgb=rgb, depth_obs=depth_obs, weights=weights)
+    return _PixelL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), weights.float().reshape(-1, 2),
+                          (tracking_l1_forward, tracking_l1_backward), (float(silhouette_floor),))
 
 
 def fused_mapping_l1(color: torch.Tensor, depth: torch.Tensor, silhouette: torch.Tensor, rgb: torch.Tensor,

@@ -3,6 +3,8 @@
 Loss (SplaTAM, the paper's geometric part): sum over pixels with valid depth and silhouette above
 a threshold of w_d |D - D_obs| + w_c |C - C_obs|, depth outliers (error above k x the median)
 excluded; the pixel set is fixed at the initial pose, and D and C are divided by the silhouette.
+With ``depth_noise_exponent`` > 0 a pixel's depth term is weighted by (median depth / D_obs)^that,
+the inverse of a depth noise that grows with distance (a structured-light sensor's).
 The pose is a unit quaternion (w, x, y, z) and a translation of world-to-camera; the lowest-loss
 pose over the iterations is kept, and iterations stop once the loss stops improving.
 With ``coarse_iters`` > 0 a stage on the frame downsampled by ``coarse_factor`` runs first and
@@ -53,10 +55,27 @@ def tracking_mask(out, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor
     return mask
 
 
+def tracking_weights(mask: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor:
+    """[H, W, 2] per-pixel weights of the depth and the colour term: ``depth_weight`` x
+    (median masked depth / D_obs)^``depth_noise_exponent`` and ``color_weight`` inside ``mask``
+    ([H, W], bool or 0/1), 0 outside.
+
+    The exponent weights depth residuals by the inverse of the sensor's noise (a structured-light
+    camera's grows as the square of the distance: exponent 2); 0 weights every pixel alike.
+    """
+    m = mask.float()
+    depth_term = m * cfg.depth_weight
+    if cfg.depth_noise_exponent > 0 and bool(mask.any()):
+        ref = depth[mask.bool()].median()
+        depth_term = depth_term * (ref / depth.clamp_min(1e-6)) ** cfg.depth_noise_exponent
+    return torch.stack([depth_term, m * cfg.color_weight], dim=-1)
+
+
 def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfig,
-                  mask: torch.Tensor | None = None, exposure: torch.Tensor | None = None) -> torch.Tensor:
-    """Summed L1 of depth and colour over ``mask`` (default: ``tracking_mask``):
-    sum_p w_d |D_p / s_p - D_obs_p| + w_c sum_c |C_pc / s_p - C_obs_pc|, s = max(silhouette, 1e-3).
+                  weights: torch.Tensor | None = None, exposure: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted L1 of depth and colour summed over the pixels:
+    sum_p a_p |D_p / s_p - D_obs_p| + b_p sum_c |C_pc / s_p - C_obs_pc|, s = max(silhouette, 1e-3),
+    with (a_p, b_p) the ``weights`` [H, W, 2] (default: ``tracking_weights`` of ``tracking_mask``).
 
     rgb [H, W, 3], depth [H, W]. Depth and colour are divided by the silhouette first: the raw
     sums are short by (1 - silhouette), a bias that pulls the pose wherever coverage is partial.
@@ -64,10 +83,10 @@ def tracking_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: TrackingConf
     so the colour term compares exp(a) C / s + b with C_obs. Computed by fused Warp kernels
     (stamics_warp.losses): fewer launches per tracking iteration.
     """
-    if mask is None:
-        mask = tracking_mask(out, depth, cfg)
+    if weights is None:
+        weights = tracking_weights(tracking_mask(out, depth, cfg), depth, cfg)
     color = out.color if exposure is None else expose(out.color, out.silhouette, exposure)
-    return fused_tracking_loss(color, out.depth, out.silhouette, rgb, depth, mask, cfg.depth_weight, cfg.color_weight)
+    return fused_tracking_loss(color, out.depth, out.silhouette, rgb, depth, weights)
 
 
 def gain_from_ratio(out, rgb: torch.Tensor, mask: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
@@ -202,20 +221,21 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     losses = torch.empty(cfg.iters, device=depth.device)  # [iters]
     poses = torch.empty(cfg.iters, 4, 4, device=depth.device)  # [iters, 4, 4]
     exposures = torch.empty(cfg.iters, 2, device=depth.device) if cfg.exposure else None  # [iters, 2]
-    mask = None
+    weights = None
     stop = None
     for it in range(1, cfg.iters + 1):
         w2c = pose_matrix(q, t)  # normalises q itself
         out = render_map(frozen, w2c, intrinsics, settings, budget)
-        if mask is None:
+        if weights is None:
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
-            mask = tracking_mask(out, depth, cfg).float()  # converted once, not by every loss call
+            mask = tracking_mask(out, depth, cfg)
+            weights = tracking_weights(mask, depth, cfg)  # once, not by every loss call
             if cfg.exposure:
                 with torch.no_grad():
-                    e[0] = gain_from_ratio(out, rgb, mask, e[1])
-        loss = tracking_loss(out, rgb, depth, cfg, mask, e if cfg.exposure else None)
+                    e[0] = gain_from_ratio(out, rgb, mask.float(), e[1])
+        loss = tracking_loss(out, rgb, depth, cfg, weights, e if cfg.exposure else None)
         losses[it - 1] = loss.detach()
         poses[it - 1] = w2c.detach()
         if cfg.exposure:

@@ -88,17 +88,16 @@ def assert_grads_match(leaves, refs, atol_fraction: float) -> None:
 # ------------------------------------------------------------------------------ tracking loss
 @pytest.mark.parametrize("device", DEVICES)
 def test_fused_tracking_loss_matches_definition(device):
-    from stamics_warp.config import TrackingConfig
     from stamics_warp.losses import fused_tracking_loss
 
     g, leaves, refs, rgb, depth_obs = pixel_loss_inputs(0, device)
-    mask = torch.rand(*depth_obs.shape, generator=g) > 0.3
-    cfg = TrackingConfig(depth_weight=1.0, color_weight=0.7)
-    fused = fused_tracking_loss(*leaves, rgb.to(device), depth_obs.to(device), mask.to(device), 1.0, 0.7)
+    mask = (torch.rand(*depth_obs.shape, generator=g) > 0.3).double()
+    # per-pixel depth weights that vary (as with depth_noise_exponent), colour weights constant
+    weights = torch.stack([mask * (0.5 + torch.rand(*depth_obs.shape, generator=g).double()), mask * 0.7], dim=-1)
+    fused = fused_tracking_loss(*leaves, rgb.to(device), depth_obs.to(device), weights.float().to(device))
     s = refs[2].clamp_min(1e-3)  # the definition, in float64 autograd
-    m = mask.double()
-    expected = ((cfg.depth_weight * (refs[1] / s - depth_obs).abs()
-                 + cfg.color_weight * (refs[0] / s[..., None] - rgb).abs().sum(-1)) * m).sum()
+    expected = (weights[..., 0] * (refs[1] / s - depth_obs).abs()
+                + weights[..., 1] * (refs[0] / s[..., None] - rgb).abs().sum(-1)).sum()
     (3.0 * fused).backward()
     (3.0 * expected).backward()
     assert abs(fused.item() - expected.item()) < 1e-4 * abs(expected.item())
@@ -109,10 +108,13 @@ def test_fused_tracking_loss_rejects_bad_shapes():
     from stamics_warp.losses import fused_tracking_loss
 
     z = torch.zeros(4, 5)
+    w = torch.zeros(4, 5, 2)
     with pytest.raises(ValueError, match="color"):
-        fused_tracking_loss(torch.zeros(4, 5, 4), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
+        fused_tracking_loss(torch.zeros(4, 5, 4), z, z, torch.zeros(4, 5, 3), z, w)
+    with pytest.raises(ValueError, match="weights"):
+        fused_tracking_loss(torch.zeros(4, 5, 3), z, z, torch.zeros(4, 5, 3), z, z)
     with pytest.raises(ValueError, match="float32"):
-        fused_tracking_loss(torch.zeros(4, 5, 3).double(), z, z, torch.zeros(4, 5, 3), z, z, 1.0, 0.5)
+        fused_tracking_loss(torch.zeros(4, 5, 3).double(), z, z, torch.zeros(4, 5, 3), z, w)
 
 
 # ------------------------------------------------------------------------------ mapping loss

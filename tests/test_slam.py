@@ -161,7 +161,7 @@ def test_losses_without_mask_indexing_match_indexed_definitions():
     from stamics_warp.config import MappingConfig, TrackingConfig
     from stamics_warp.mapping import mapping_loss
     from stamics_warp.render import RenderOutput
-    from stamics_warp.tracking import tracking_loss
+    from stamics_warp.tracking import tracking_loss, tracking_weights
 
     g = torch.Generator().manual_seed(0)
     h, w = 24, 32
@@ -175,7 +175,7 @@ def test_losses_without_mask_indexing_match_indexed_definitions():
     sil = out.silhouette
     expected = (cfg.depth_weight * (out.depth / sil - depth).abs()[mask].sum()
                 + cfg.color_weight * (out.color / sil[..., None] - rgb).abs().sum(-1)[mask].sum())
-    assert torch.allclose(tracking_loss(out, rgb, depth, cfg, mask), expected, rtol=1e-5)
+    assert torch.allclose(tracking_loss(out, rgb, depth, cfg, tracking_weights(mask, depth, cfg)), expected, rtol=1e-5)
 
     mcfg = MappingConfig(ssim_weight=0.0)
     valid = depth > 0

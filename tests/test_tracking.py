@@ -15,7 +15,7 @@ from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.mapping import _optimise_map, map_frames
 from stamics_warp.render import RenderSettings, render_map
-from stamics_warp.tracking import _optimise_pose, downsample_frame, early_stop, track_frame
+from stamics_warp.tracking import _optimise_pose, downsample_frame, early_stop, track_frame, tracking_weights
 
 K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
 SETTINGS = RenderSettings(check_inputs=False)
@@ -136,6 +136,26 @@ def test_exposure_is_estimated_with_the_pose():
     coarse = track_frame(gmap, rgb, depth, K, torch.eye(4), TrackingConfig(**base, coarse_iters=20, exposure=True),
                          SETTINGS, init_exposure=true_exposure)
     torch.testing.assert_close(coarse.exposure, true_exposure, atol=0.02, rtol=0)
+
+
+def test_tracking_weights_follow_the_depth_noise_model():
+    """Depth term: depth_weight x (median masked depth / depth)^exponent inside the mask, so a
+    pixel twice as far as the median weighs 1/8 at exponent 3; colour term: color_weight; 0
+    outside the mask; exponent 0 leaves every pixel's weight alike."""
+    depth = torch.tensor([[1.0, 2.0, 4.0], [2.0, 8.0, 0.0]])
+    mask = depth > 0
+    mask[1, 1] = False  # a pixel with depth left out (not covered): no weight, not in the median
+    cfg = TrackingConfig(depth_weight=1.5, color_weight=0.7, depth_noise_exponent=3.0)
+    w = tracking_weights(mask, depth, cfg)  # [2, 3, 2]; median of 1, 2, 4, 2 is 2 (torch: lower middle)
+    want_depth = torch.tensor([[1.5 * 8.0, 1.5, 1.5 / 8.0], [1.5, 0.0, 0.0]])
+    torch.testing.assert_close(w[..., 0], want_depth)
+    torch.testing.assert_close(w[..., 1], 0.7 * mask.float())
+    flat = tracking_weights(mask, depth, TrackingConfig(depth_weight=1.5, color_weight=0.7))
+    torch.testing.assert_close(flat[..., 0], 1.5 * mask.float())
+    nothing = tracking_weights(torch.zeros_like(mask), depth, cfg)
+    assert not nothing.any()
+    with pytest.raises(ConfigError, match="depth_noise_exponent"):
+        load_config("default", ["tracking.depth_noise_exponent=-1"])
 
 
 def test_coarse_settings_are_validated():
