@@ -42,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(result.metrics, indent=2))
-    print(f"wrote {out}/ (metrics.json, traj_est.txt, trajectory.png, renders/, map.usdc, map.ply, checkpoint.pt)")
+    # what the run actually wrote (the map exports are optional: output.export_usd / export_ply)
+    written = [name for name in ("metrics.json", "traj_est.txt", "traj_gt.txt", "trajectory.png", "renders", "map.usdc",
+                                 "map.ply", "checkpoint.pt") if (out / name).exists()]
+    print(f"wrote {out}/ ({', '.join(written)})")
     return 0
 
 
