@@ -158,6 +158,35 @@ def test_tracking_weights_follow_the_depth_noise_model():
         load_config("default", ["tracking.depth_noise_exponent=-1"])
 
 
+def near_and_far_map(seed: int = 0) -> GaussianMap:
+    """A bumpy textured patch 1 m in front of the identity camera, before a wall about 4 m away."""
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.linspace(-0.5, 0.5, 30), torch.linspace(-0.35, 0.35, 22), indexing="ij")
+    near = torch.stack([xs - 0.4, ys, 1.0 + 0.1 * torch.sin(8 * xs) * torch.cos(6 * ys)], -1).reshape(-1, 3)
+    ys, xs = torch.meshgrid(torch.linspace(-2.0, 2.0, 40), torch.linspace(-1.0, 3.0, 40), indexing="ij")
+    far = torch.stack([xs, ys, 4.0 + 0.3 * torch.sin(2 * xs)], -1).reshape(-1, 3)
+    radii = torch.cat([torch.full((near.shape[0],), 0.025), torch.full((far.shape[0],), 0.09)])
+    pts = torch.cat([near, far])
+    return GaussianMap.from_points(pts, torch.rand(pts.shape[0], 3, generator=g), radii, opacity=0.9)
+
+
+def test_depth_noise_weighting_tracks_closer_under_distance_dependent_noise():
+    """Depth noise with a standard deviation of 0.005 z^2 (a structured-light sensor's form):
+    weighting residuals by (median / z)^2 tracks closer than weighting them alike, for each
+    noise draw (measured: 3.0-3.8 mm against 4.9-5.7 mm). All 150 iterations run: the weighted
+    loss can rise for a while under Adam's first steps here, which a patience would stop at."""
+    gmap = near_and_far_map()
+    gt = small_motion(0.03, 0.02)
+    rgb, depth = observe(gmap, gt)
+    base = {"iters": 150, "lr_rotation": 2e-3, "lr_translation": 2e-3, "early_stop_patience": 0, "color_weight": 0.0}
+    for seed in (10, 11):
+        g = torch.Generator().manual_seed(seed)
+        noisy = (depth + 0.005 * depth**2 * torch.randn(depth.shape, generator=g)) * (depth > 0)
+        alike = track_frame(gmap, rgb, noisy, K, torch.eye(4), TrackingConfig(**base), SETTINGS)
+        weighted = track_frame(gmap, rgb, noisy, K, torch.eye(4), TrackingConfig(**base, depth_noise_exponent=2.0), SETTINGS)
+        assert centre_error(weighted.w2c, gt) < 0.85 * centre_error(alike.w2c, gt)
+
+
 def test_coarse_settings_are_validated():
     for key, value in (("coarse_iters", -1), ("coarse_factor", 1), ("coarse_dilation", -0.1), ("lr_exposure", 0)):
         with pytest.raises(ConfigError, match=key):
