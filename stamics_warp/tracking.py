@@ -63,11 +63,14 @@ def tracking_weights(mask: torch.Tensor, depth: torch.Tensor, cfg: TrackingConfi
     The exponent weights depth residuals by the inverse of the sensor's noise (a structured-light
     camera's grows as the square of the distance: exponent 2); 0 weights every pixel alike.
     """
-    m = mask.float()
+    inside = mask.bool()
+    m = inside.float()
     depth_term = m * cfg.depth_weight
-    if cfg.depth_noise_exponent > 0 and bool(mask.any()):
-        ref = depth[mask.bool()].median()
-        depth_term = depth_term * (ref / depth.clamp_min(1e-6)) ** cfg.depth_noise_exponent
+    if cfg.depth_noise_exponent > 0 and bool(inside.any()):
+        ref = depth[inside].median()
+        # the power only inside: outside, a depth of 0 would give inf, and inf x 0 = NaN
+        scale = torch.where(inside, ref / depth.clamp_min(1e-6), torch.ones((), device=depth.device))
+        depth_term = depth_term * scale**cfg.depth_noise_exponent
     return torch.stack([depth_term, m * cfg.color_weight], dim=-1)
 
 

@@ -154,6 +154,9 @@ def test_tracking_weights_follow_the_depth_noise_model():
     torch.testing.assert_close(flat[..., 0], 1.5 * mask.float())
     nothing = tracking_weights(torch.zeros_like(mask), depth, cfg)
     assert not nothing.any()
+    # a steep exponent stays finite: the pixel without depth is outside the mask
+    steep = tracking_weights(mask, depth, TrackingConfig(depth_noise_exponent=8.0))
+    assert torch.isfinite(steep).all() and steep[1, 2, 0] == 0
     with pytest.raises(ConfigError, match="depth_noise_exponent"):
         load_config("default", ["tracking.depth_noise_exponent=-1"])
 
