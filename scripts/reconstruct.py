@@ -42,10 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(result.metrics, indent=2))
-    # what the run actually wrote (the map exports are optional: output.export_usd / export_ply)
-    written = [name for name in ("metrics.json", "traj_est.txt", "traj_gt.txt", "trajectory.png", "renders", "map.usdc",
-                                 "map.ply", "checkpoint.pt") if (out / name).exists()]
-    print(f"wrote {out}/ ({', '.join(written)})")
+    # the folder as it stands, not a fixed list (the map exports are optional: output.export_usd / export_ply)
+    print(f"outputs in {out}/: {', '.join(sorted(p.name for p in out.iterdir()))}")
     return 0
 
 
