@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-cuda-graphs", action="store_true",
+                    help="launch every operation from the host (RenderSettings.cuda_graphs=False)")
     args = ap.parse_args()
 
     from stamics_warp.camera import Intrinsics
@@ -46,7 +48,7 @@ def main() -> None:
     eye = torch.eye(4, device=device)
     out = render_map(gmap, eye, K)
     rgb, depth = out.color.detach(), out.normalized_depth.detach()
-    settings = RenderSettings(check_inputs=False)
+    settings = RenderSettings(check_inputs=False, cuda_graphs=not args.no_cuda_graphs)
     track_cfg = TrackingConfig(iters=args.iters, early_stop_patience=0, silhouette_threshold=0.0)
     map_cfg = MappingConfig(iters=args.iters)
     frames = [Keyframe(0, eye, rgb, depth)]
@@ -67,7 +69,8 @@ def main() -> None:
     tracking = best_of(lambda: track_frame(gmap, rgb, depth, K, eye, track_cfg, settings))
     mapping = best_of(lambda: map_frames(gmap, frames, K, map_cfg, settings, torch.Generator().manual_seed(0)))
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    print(f"\n{name}, 64 Gaussians, 16x16 pixels, best of {args.repeats} x {args.iters} iterations\n")
+    graphs = "" if device.type == "cpu" else (", eager" if args.no_cuda_graphs else ", CUDA graphs")
+    print(f"\n{name}, 64 Gaussians, 16x16 pixels, best of {args.repeats} x {args.iters} iterations{graphs}\n")
     print("| iteration | ms (host-bound) |")
     print("|---|---|")
     print(f"| tracking | {tracking:.3f} |")

@@ -224,11 +224,15 @@ class RenderConfig:
         staged: composite through shared memory (RenderSettings.staged); null picks it on CUDA
             and the per-pixel kernels on the CPU. false on CUDA is the per-pixel path, for
             comparisons.
+        cuda_graphs: replay the tracking and mapping iterations as CUDA graphs on CUDA
+            (RenderSettings.cuda_graphs: one launch per iteration instead of some fifty from the
+            host); false launches each operation from Python, for comparisons.
     """
 
     tile_size: int | None = None
     screen_dilation: float = 0.0
     staged: bool | None = None
+    cuda_graphs: bool = True
 
     def __post_init__(self):
         self.settings()  # RenderSettings checks the values
@@ -238,7 +242,7 @@ class RenderConfig:
         from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
 
         return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation,
-                              staged=self.staged)
+                              staged=self.staged, cuda_graphs=self.cuda_graphs)
 
 
 @dataclass

@@ -7,6 +7,7 @@ keeps observed surfaces opaque; depth terms are means over valid-depth pixels.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -14,6 +15,7 @@ import torch
 from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
+from stamics_warp.graphs import StepGraph
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_ssim
 from stamics_warp.render import RenderSettings, render, render_map, run_with_budget
@@ -129,18 +131,43 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
     params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
     lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
            "colors": cfg.lr_colors, "features": cfg.lr_features}
+    cuda = gmap.means.is_cuda
     opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in PARAM_NAMES if params[n].numel()], eps=1e-15,
-                           fused=gmap.means.is_cuda)
-    loss = torch.tensor(float("nan"))
-    for _ in range(iters):
-        kf = frames[int(torch.randint(0, len(frames), (1,), generator=generator))]
+                           fused=cuda, capturable=cuda)
+    # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
+    # the iteration replays as one CUDA graph on CUDA (StepGraph) whichever frame it maps.
+    frame_rgb = frames[-1].rgb.clone()  # [H, W, 3]
+    frame_depth = frames[-1].depth.clone()  # [H, W]
+    frame_w2c = frames[-1].w2c.clone()  # [4, 4]
+    last_loss = torch.full((), float("nan"), device=gmap.means.device)
+    unchecked = dataclasses.replace(settings, check_inputs=False)
+    calls = 0
+
+    def step():
+        nonlocal calls
+        calls += 1  # inputs checked (a host sync) in the first, eager iteration only
         out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
-                     params["features"], kf.w2c, intrinsics, settings, budget)
-        loss = mapping_loss(out, kf.rgb, kf.depth, cfg)
+                     params["features"], frame_w2c, intrinsics, settings if calls == 1 else unchecked, budget)
+        loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
+        last_loss.copy_(loss.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    return params, loss
+
+    # a replay needs the renders' buffers shared (an exactly sized render reads its size on the host)
+    iteration = StepGraph(step, gmap.means.device,
+                          enabled=settings.cuda_graphs and budget is not None and budget.buffers is not None)
+    loaded = len(frames) - 1
+    for _ in range(iters):
+        index = int(torch.randint(0, len(frames), (1,), generator=generator))
+        if index != loaded:
+            kf = frames[index]
+            frame_rgb.copy_(kf.rgb)
+            frame_depth.copy_(kf.depth)
+            frame_w2c.copy_(kf.w2c)
+            loaded = index
+        iteration()
+    return params, last_loss
 
 
 def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[GaussianMap, int]:

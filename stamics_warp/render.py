@@ -45,6 +45,9 @@ class RenderSettings:
             each batch of the tile's Gaussians once for all its pixels); None picks them on CUDA
             and the per-pixel kernels on the CPU, where they need ``wp.config.enable_cpu_blocks``
             (Warp's experimental CPU thread blocks, which the tests use to check them).
+        cuda_graphs: the tracking and mapping loops replay each iteration after their first as a
+            CUDA graph (stamics_warp.graphs.StepGraph) on CUDA; False launches every operation
+            from the host each iteration. No effect on the CPU or on a single render.
     """
 
     near: float = 0.01
@@ -55,6 +58,7 @@ class RenderSettings:
     check_inputs: bool = True
     tile_size: int | None = None
     staged: bool | None = None
+    cuda_graphs: bool = True
 
     def __post_init__(self):
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:

@@ -24,6 +24,7 @@ from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.exposure import expose, identity_exposure
 from stamics_warp.gaussians import GaussianMap
+from stamics_warp.graphs import StepGraph
 from stamics_warp.losses import fused_tracking_loss
 from stamics_warp.render import RenderSettings, render_map, run_with_budget
 
@@ -211,25 +212,33 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
                    init_exposure: torch.Tensor | None = None) -> TrackingResult:
     # The losses and poses stay on the device and are read every ``check_every`` iterations:
     # a read per iteration waited for the GPU each time. Iterations past the stopping point
-    # are discarded, so the result is that of checking every iteration.
+    # are discarded, so the result is that of checking every iteration. Each iteration after
+    # the first is the replay of a CUDA graph on CUDA (StepGraph): it records its loss and pose
+    # at the position ``done`` holds on the device.
+    device = depth.device
     q0, t0 = quat_trans_from_w2c(init_w2c)
     q = q0.clone().requires_grad_(True)
     t = t0.clone().requires_grad_(True)
     groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
-    e0 = identity_exposure(depth.device) if init_exposure is None else init_exposure.detach().to(depth.device)
+    e0 = identity_exposure(device) if init_exposure is None else init_exposure.detach().to(device)
     e = e0.clone().requires_grad_(True) if cfg.exposure else e0
     if cfg.exposure:
         groups.append({"params": [e], "lr": cfg.lr_exposure})
-    opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda)  # fused: one launch per step instead of a dozen
-    losses = torch.empty(cfg.iters, device=depth.device)  # [iters]
-    poses = torch.empty(cfg.iters, 4, 4, device=depth.device)  # [iters, 4, 4]
-    exposures = torch.empty(cfg.iters, 2, device=depth.device) if cfg.exposure else None  # [iters, 2]
+    # fused: one launch per step instead of a dozen; capturable: its step count on the device
+    opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda, capturable=q.is_cuda)
+    losses = torch.empty(cfg.iters, device=device)  # [iters]
+    poses = torch.empty(cfg.iters, 4, 4, device=device)  # [iters, 4, 4]
+    exposures = torch.empty(cfg.iters, 2, device=device)  # [iters, 2]
+    done = torch.zeros(1, dtype=torch.long, device=device)  # [1] iterations recorded
     weights = None
-    stop = None
-    for it in range(1, cfg.iters + 1):
+    unchecked = dataclasses.replace(settings, check_inputs=False)
+
+    def step():
+        nonlocal weights
         w2c = pose_matrix(q, t)  # normalises q itself
-        out = render_map(frozen, w2c, intrinsics, settings, budget)
-        if weights is None:
+        # inputs checked (a host sync) in the first, eager iteration only
+        out = render_map(frozen, w2c, intrinsics, settings if weights is None else unchecked, budget)
+        if weights is None:  # the first iteration
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
@@ -239,18 +248,25 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
                 with torch.no_grad():
                     e[0] = gain_from_ratio(out, rgb, mask.float(), e[1])
         loss = tracking_loss(out, rgb, depth, cfg, weights, e if cfg.exposure else None)
-        losses[it - 1] = loss.detach()
-        poses[it - 1] = w2c.detach()
-        if cfg.exposure:
-            exposures[it - 1] = e.detach()
+        losses.index_copy_(0, done, loss.detach().reshape(1))
+        poses.index_copy_(0, done, w2c.detach().unsqueeze(0))
+        exposures.index_copy_(0, done, e.detach().unsqueeze(0))
+        done.add_(1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    # a replay needs the renders' buffers shared (an exactly sized render reads its size on the host)
+    iteration = StepGraph(step, device,
+                          enabled=settings.cuda_graphs and budget is not None and budget.buffers is not None)
+    stop = None
+    for it in range(1, cfg.iters + 1):
+        iteration()
         if it % cfg.check_every == 0 or it == cfg.iters:
             history = losses[:it].tolist()
             stop = early_stop(history, cfg)
             if stop is not None:
                 break
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
     iterations, best_it = stop
     if best_it == 0:
         return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations,

@@ -1,0 +1,95 @@
+"""CUDA graphs of the optimisation loops' iterations.
+
+A tracking or mapping iteration issues some fifty launches (the pose, the projection, binning,
+sort and compositing kernels, the loss, autograd's backward, Adam), each paid in host time:
+Python, Warp's argument packing, torch's dispatch and autograd engine. On a fast GPU that host
+time is as long as the GPU's work, and on a slow host longer, so the loop waits on the CPU.
+``StepGraph`` captures one iteration, torch and Warp launches together, into a CUDA graph and
+replays it: one launch per iteration, whatever the host.
+
+A captured step replays the same launches on the same memory, so it must
+- read and write only tensors and Warp arrays that keep their storage from call to call: the
+  parameters and optimiser state, frame buffers refilled in place (``copy_``) between calls, result
+  buffers written at a position held on the device;
+- render with an ``IntersectionBudget`` whose buffers are shared (``run_with_budget``) and which has
+  already calibrated (its first render counts on the host);
+- not synchronise with the host (no ``.item()``, ``.tolist()``, ``bool(tensor)``: the loops read
+  their results every few iterations, outside the step), and use a capturable optimiser
+  (``torch.optim.Adam(..., capturable=True)``).
+The first call runs eagerly (it allocates the buffers, Adam's state and the budget's capacity),
+the second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every
+call runs eagerly: the results are the same either way (tests/test_graphs.py).
+"""
+from __future__ import annotations
+
+import functools
+import warnings
+from collections.abc import Callable
+
+import torch
+import warp as wp
+
+
+@functools.lru_cache(maxsize=None)
+def _capture_stream(device: torch.device) -> tuple[torch.cuda.Stream, wp.Stream]:
+    """A side stream for captures (the legacy default stream cannot capture), as torch and Warp see it."""
+    stream = torch.cuda.Stream(device=device)
+    return stream, wp.stream_from_torch(stream)
+
+
+class StepGraph:
+    """Runs ``step`` (one optimisation iteration) eagerly once, then as the replay of a CUDA graph.
+
+    Args:
+        step: the iteration; called with no arguments, its results left in place (see the module
+            docstring for what it may do).
+        device: where it runs; graphs are used on CUDA only.
+        enabled: False runs every call eagerly (for comparisons, or a step that cannot be captured).
+    """
+
+    def __init__(self, step: Callable[[], None], device: torch.device, enabled: bool = True):
+        self._step = step
+        self.device = torch.device(device)
+        self.enabled = enabled and self.device.type == "cuda"
+        self.replays = 0  # calls run from the graph (the tests check it)
+        self._calls = 0
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._warp_graph = None  # keeps what Warp allocated during the capture alive with the graph
+
+    def __call__(self) -> None:
+        self._calls += 1
+        if not self.enabled or self._calls == 1:
+            self._step()
+            return
+        if self._graph is None and not self._capture():
+            self._step()  # the capture failed (warned): eager from here on
+            return
+        self._graph.replay()
+        self.replays += 1
+
+    def _capture(self) -> bool:
+        torch_stream, warp_stream = _capture_stream(self.device)
+        torch_stream.wait_stream(torch.cuda.current_stream(self.device))  # after the eager work before it
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.stream(torch_stream), wp.ScopedStream(warp_stream):
+                graph.capture_begin()
+                try:
+                    wp.capture_begin(stream=warp_stream, external=True, force_module_load=False)
+                    try:
+                        self._step()
+                    finally:
+                        self._warp_graph = wp.capture_end(stream=warp_stream)
+                finally:
+                    graph.capture_end()
+        except Exception as exc:  # noqa: BLE001  (any failure of the capture falls back to eager steps)
+            warnings.warn(f"CUDA graph capture of an optimisation step failed ({type(exc).__name__}: {exc}); "
+                          "running it eagerly (set render.cuda_graphs=false to skip the attempt)", RuntimeWarning,
+                          stacklevel=3)
+            self.enabled = False
+            self._warp_graph = None
+            torch.cuda.synchronize(self.device)
+            return False
+        torch.cuda.current_stream(self.device).wait_stream(torch_stream)
+        self._graph = graph
+        return True

@@ -1,0 +1,169 @@
+"""CUDA graphs of the optimisation iterations (stamics_warp.graphs): a replayed step does what
+the eager one does, tracking and mapping give the same results with graphs as without, and a
+step that cannot be captured falls back to eager steps with a warning."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+import warp as wp
+
+from stamics_warp import graphs, mapping, tracking
+from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.config import MappingConfig, TrackingConfig, load_config
+from stamics_warp.gaussians import GaussianMap
+from stamics_warp.keyframes import Keyframe
+from stamics_warp.render import RenderSettings, render_map
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+
+
+@wp.kernel
+def _add_one(a: wp.array(dtype=float)):
+    i = wp.tid()
+    a[i] = a[i] + 1.0
+
+
+def _counting_step(x: torch.Tensor):
+    """x += 1 twice: once by torch, once by a Warp kernel on the same memory."""
+    wp.init()
+    wx = wp.from_torch(x)
+
+    def step():
+        x.add_(1.0)
+        wp.launch(_add_one, dim=x.numel(), inputs=[wx], device=str(wx.device))
+
+    return step
+
+
+def test_step_graph_runs_eagerly_on_the_cpu():
+    x = torch.zeros(8)
+    step = graphs.StepGraph(_counting_step(x), torch.device("cpu"))
+    for _ in range(4):
+        step()
+    assert not step.enabled and step.replays == 0
+    assert torch.equal(x, torch.full((8,), 8.0))
+
+
+@CUDA
+def test_step_graph_replays_torch_and_warp_work():
+    x = torch.zeros(1000, device="cuda")
+    step = graphs.StepGraph(_counting_step(x), x.device)
+    for _ in range(5):
+        step()
+    assert step.replays == 4  # the first call eager, then capture and replay
+    assert torch.equal(x.cpu(), torch.full((1000,), 10.0))
+
+
+@CUDA
+def test_a_step_that_syncs_falls_back_to_eager_with_a_warning():
+    x = torch.zeros(4, device="cuda")
+    seen = []
+
+    def step():
+        x.add_(1.0)
+        seen.append(float(x[0]))  # a host read: cannot be captured
+
+    graphed = graphs.StepGraph(step, x.device)
+    with pytest.warns(RuntimeWarning, match="CUDA graph capture"):
+        for _ in range(4):
+            graphed()
+    assert not graphed.enabled and graphed.replays == 0
+    assert torch.equal(x.cpu(), torch.full((4,), 4.0))  # every step ran exactly once
+    assert seen[-1] == 4.0
+
+
+def _recording_step_graphs(monkeypatch, module) -> list:
+    made = []
+
+    class Recording(graphs.StepGraph):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(module, "StepGraph", Recording)
+    return made
+
+
+def _wall_map(device: str, seed: int = 0) -> GaussianMap:
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.linspace(-0.9, 0.9, 40), torch.linspace(-1.2, 1.2, 52), indexing="ij")
+    z = 2.0 + 0.2 * torch.sin(3 * xs) * torch.cos(2 * ys)
+    pts = torch.stack([xs, ys, z], -1).reshape(-1, 3)
+    colors = torch.rand(pts.shape[0], 3, generator=g)
+    return GaussianMap.from_points(pts.to(device), colors.to(device), torch.full((pts.shape[0],), 0.04, device=device),
+                                   opacity=0.9)
+
+
+def _motion(dx: float, angle: float, device: str) -> torch.Tensor:
+    half = angle / 2
+    return pose_matrix(torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0], device=device),
+                       torch.tensor([dx, 0.01, 0.0], device=device))
+
+
+@CUDA
+@pytest.mark.parametrize("exposure", [False, True])
+def test_tracking_with_graphs_matches_tracking_without(monkeypatch, exposure):
+    made = _recording_step_graphs(monkeypatch, tracking)
+    gmap = _wall_map("cuda")
+    gt = _motion(0.03, 0.02, "cuda")
+    out = render_map(gmap, gt, K)
+    rgb, depth = out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach()
+    # A short fixed run: the order of float atomics differs from run to run, and over many
+    # iterations near convergence that noise grows (measured on an H100: eager against eager,
+    # 80 iterations at lr 2e-3, the poses 1 mm apart); over 16 the runs agree to 1e-7.
+    cfg = TrackingConfig(iters=12, lr_rotation=1e-3, lr_translation=1e-3, early_stop_patience=0, exposure=exposure,
+                         coarse_iters=4)
+    settings = RenderSettings(check_inputs=False)
+    init = torch.eye(4, device="cuda")
+    graphed = tracking.track_frame(gmap, rgb, depth, K, init, cfg, settings)
+    assert len(made) == 2 and all(g.enabled and g.replays > 0 for g in made)  # both stages replayed
+    eager = tracking.track_frame(gmap, rgb, depth, K, init, cfg, dataclasses.replace(settings, cuda_graphs=False))
+    assert not made[-1].enabled and made[-1].replays == 0
+    assert graphed.iterations == eager.iterations == 16
+    assert graphed.initial_loss == pytest.approx(eager.initial_loss, rel=1e-5)
+    assert graphed.loss == pytest.approx(eager.loss, rel=1e-5)
+    assert torch.allclose(graphed.w2c, eager.w2c, atol=1e-5)
+    assert torch.allclose(graphed.exposure, eager.exposure, atol=1e-5)
+    # and the tracker moved towards the truth
+    err = (torch.linalg.inv(graphed.w2c)[:3, 3] - torch.linalg.inv(gt)[:3, 3]).norm()
+    assert float(err) < 0.8 * float(torch.linalg.inv(gt)[:3, 3].norm())
+
+
+@CUDA
+def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
+    made = _recording_step_graphs(monkeypatch, mapping)
+    truth = _wall_map("cuda", seed=1)
+    poses = [torch.eye(4, device="cuda"), _motion(0.05, 0.03, "cuda"), _motion(-0.04, -0.02, "cuda")]
+    frames = []
+    for i, w2c in enumerate(poses):
+        out = render_map(truth, w2c, K)
+        frames.append(Keyframe(i, w2c, out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach()))
+    settings = RenderSettings(check_inputs=False)
+    cfg = MappingConfig(iters=40, lr_colors=0.02)
+    results = {}
+    for use_graphs in (True, False):
+        gmap = _wall_map("cuda", seed=2)  # the same geometry, other colours: mapping has work to do
+        res = mapping.map_frames(gmap, frames, K, cfg, dataclasses.replace(settings, cuda_graphs=use_graphs),
+                                 torch.Generator().manual_seed(0))
+        results[use_graphs] = (gmap, res)
+        assert made[-1].enabled == use_graphs and (made[-1].replays == cfg.iters - 1) == use_graphs
+    (g_map, g_res), (e_map, e_res) = results[True], results[False]
+    assert g_res.loss == pytest.approx(e_res.loss, rel=1e-3)
+    # Parameters are compared through their renders: with Adam's normalised steps a Gaussian
+    # whose gradient is near zero moves by up to the learning rate either way on the order of
+    # the float atomics, where the images agree.
+    for kf in frames:
+        g_out, e_out = render_map(g_map, kf.w2c, K), render_map(e_map, kf.w2c, K)
+        assert (g_out.color - e_out.color).abs().mean() < 2e-3
+        assert (g_out.depth - e_out.depth).abs().mean() < 2e-3
+        before_err = (render_map(_wall_map("cuda", seed=2), kf.w2c, K).color - kf.rgb).abs().mean()
+        assert (g_out.color - kf.rgb).abs().mean() < 0.5 * before_err  # it did optimise
+
+
+def test_cuda_graphs_is_a_render_config_key():
+    assert load_config("default").render.settings().cuda_graphs is True
+    assert load_config("default", ["render.cuda_graphs=false"]).render.settings().cuda_graphs is False
