@@ -12,6 +12,8 @@ consecutive entries (cached lines) instead of chasing ``sorted_ids[k]`` into ran
 """
 import warp as wp
 
+from stamics_warp.kernels.projection import alpha_extent_sq, tile_touched
+
 # Depth enters the sort key quantised to 2^-20 m (about 1 micrometre) over [0, 4096) m.
 DEPTH_KEY_SCALE = wp.constant(1048576.0)
 DEPTH_KEY_MAX = wp.constant(4294967295.0)
@@ -26,10 +28,15 @@ def num_overlaps(inclusive: wp.array(dtype=wp.int32), n: int):
 @wp.kernel
 def emit_tile_keys(
     depth: wp.array(dtype=float),  # [N]
+    xy: wp.array(dtype=wp.vec2),  # [N] screen-space centre
+    inv_sigma: wp.array(dtype=wp.vec2),  # [N]
+    opacity: wp.array(dtype=float),  # [N]
     tile_rect: wp.array(dtype=wp.vec4i),  # [N]
-    tile_count: wp.array(dtype=wp.int32),  # [N]
+    tile_count: wp.array(dtype=wp.int32),  # [N] tiles of the rectangle the footprint reaches
     inclusive: wp.array(dtype=wp.int32),  # [N] inclusive scan of tile_count
     tiles_x: int,
+    tile_size: int,
+    min_alpha: float,
     capacity: int,
     keys: wp.array(dtype=wp.int64),  # [2 capacity] (radix sort scratch doubles it)
     values: wp.array(dtype=wp.int32),  # [2 capacity]
@@ -39,15 +46,19 @@ def emit_tile_keys(
     if n == 0:
         return
     rect = tile_rect[i]
+    c = xy[i]
+    s = inv_sigma[i]
+    ext2 = alpha_extent_sq(opacity[i], min_alpha)  # as project_gaussians computed it
     dq = wp.int64(wp.clamp(depth[i] * DEPTH_KEY_SCALE, 0.0, DEPTH_KEY_MAX))
     k = inclusive[i] - n
     for ty in range(rect[1], rect[3]):
         for tx in range(rect[0], rect[2]):
-            if k >= 0 and k < capacity:
-                tile = wp.int64(ty * tiles_x + tx)
-                keys[k] = (tile << wp.int64(32)) | dq
-                values[k] = i
-            k += 1
+            if tile_touched(c[0], c[1], s[0], s[1], ext2, tx, ty, tile_size):
+                if k >= 0 and k < capacity:
+                    tile = wp.int64(ty * tiles_x + tx)
+                    keys[k] = (tile << wp.int64(32)) | dq
+                    values[k] = i
+                k += 1
 
 
 @wp.kernel

@@ -10,6 +10,29 @@ from stamics_warp.kernels.lanes import lane_sum
 
 POSE_GRAD_SLOTS = wp.constant(1024)
 
+
+@wp.func
+def tile_touched(u: float, v: float, inv_sx: float, inv_sy: float, ext2: float, tx: int, ty: int, tile_size: int):
+    """Whether the Gaussian centred at (u, v) with 1/std (inv_sx, inv_sy) reaches min_alpha at
+    some pixel centre of tile (tx, ty): at its pixel nearest the centre, (d / sigma)^2 <= ext2.
+
+    The bounding rectangle of the footprint also takes tiles that only its corner crosses, where
+    every pixel computes alpha below min_alpha and skips it (11-12% of the pairs on room0's
+    first-frame map). The margin keeps a pixel on the boundary that the raster kernels, rounding
+    otherwise, would still draw."""
+    x_lo = float(tx * tile_size)
+    y_lo = float(ty * tile_size)
+    # the falloff is separable: the nearest pixel centre is the nearest integer on each axis
+    dx = (wp.clamp(wp.round(u), x_lo, x_lo + float(tile_size - 1)) - u) * inv_sx
+    dy = (wp.clamp(wp.round(v), y_lo, y_lo + float(tile_size - 1)) - v) * inv_sy
+    return dx * dx + dy * dy <= ext2 * 1.0001 + 1e-4
+
+
+@wp.func
+def alpha_extent_sq(o: float, min_alpha: float):
+    """(d / sigma)^2 beyond which o exp(-(d / sigma)^2 / 2) is below min_alpha."""
+    return 2.0 * wp.log(o / min_alpha)
+
 @wp.kernel
 def project_gaussians(
     means: wp.array(dtype=wp.vec3),  # [N]
@@ -59,9 +82,12 @@ def project_gaussians(
     if not (wp.isfinite(u) and wp.isfinite(v) and wp.isfinite(sx) and wp.isfinite(sy) and sx > 0.0 and sy > 0.0):
         return  # a non-finite pose or Gaussian (a diverging optimisation): culled, never binned
     xy[i] = wp.vec2(u, v)
-    inv_sigma[i] = wp.vec2(1.0 / sx, 1.0 / sy)
+    inv_sx = 1.0 / sx
+    inv_sy = 1.0 / sy
+    inv_sigma[i] = wp.vec2(inv_sx, inv_sy)
     # Beyond this many std the Gaussian's alpha is below min_alpha everywhere.
-    ext = wp.sqrt(2.0 * wp.log(o / min_alpha))
+    ext2 = alpha_extent_sq(o, min_alpha)
+    ext = wp.sqrt(ext2)
     ts = float(tile_size)
     # Clamp in float before int conversion: near-plane Gaussians project to huge coordinates.
     fx0 = wp.clamp(wp.floor((u - sx * ext) / ts), 0.0, float(tiles_x))
@@ -75,7 +101,12 @@ def project_gaussians(
     if x1 <= x0 or y1 <= y0:
         return
     tile_rect[i] = wp.vec4i(x0, y0, x1, y1)
-    tile_count[i] = (x1 - x0) * (y1 - y0)
+    count = int(0)  # the rectangle's tiles that the footprint reaches (binning.emit_tile_keys emits the same)
+    for ty in range(y0, y1):
+        for tx in range(x0, x1):
+            if tile_touched(u, v, inv_sx, inv_sy, ext2, tx, ty, tile_size):
+                count += 1
+    tile_count[i] = count
 
 
 @wp.kernel

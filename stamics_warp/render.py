@@ -307,7 +307,8 @@ def raster_forward(
     st.sorted_ids = _array(pool, "sorted_ids", max(2 * capacity, 1), wp.int32, device, zero=False)
     if capacity > 0:
         keys = _array(pool, "keys", 2 * capacity, wp.int64, device, zero=False)
-        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.tile_rect, st.tile_count, inclusive, st.tiles_x, capacity],
+        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.xy, st.inv_sigma, st.opacity, st.tile_rect, st.tile_count,
+                                                 inclusive, st.tiles_x, st.tile, settings.min_alpha, capacity],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
         tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
         if budget is not None:

@@ -469,3 +469,60 @@ def test_non_finite_gaussians_are_culled_not_binned():
         bad[field][0] = value
         out = render(**bad, w2c=torch.eye(4), intrinsics=K, settings=settings)
         assert torch.allclose(out.color, clean.color, atol=1e-6), field
+
+
+# ------------------------------------------------------------------------------------ binning
+def _bin(scene: dict, intrinsics: Intrinsics, settings: RenderSettings):
+    """The render's binning state (raster_forward with Warp arrays), on the CPU."""
+    from stamics_warp.render import raster_forward
+
+    values = torch.cat([scene["colors"], scene["features"]], dim=1).contiguous()
+    with wp.ScopedDevice("cpu"):
+        return raster_forward(
+            wp.from_torch(scene["means"].contiguous(), dtype=wp.vec3), wp.from_torch(scene["log_radii"].contiguous()),
+            wp.from_torch(scene["opacity_logits"].contiguous()), wp.from_torch(values, dtype=value_vector(values.shape[1])),
+            wp.from_torch(torch.eye(4).reshape(1, 4, 4).contiguous(), dtype=wp.mat44), intrinsics, settings)
+
+
+def test_binning_skips_a_tile_the_footprint_only_grazes():
+    """A Gaussian near the corner of four 16x16 tiles whose bounding square reaches all four but
+    whose alpha reaches min_alpha on three: it is binned to those three."""
+    cam = Intrinsics(fx=100.0, fy=100.0, cx=0.0, cy=0.0, width=32, height=32)
+    settings = RenderSettings(tile_size=16)
+    z, o = 2.0, 0.9
+    extent = math.sqrt(2 * math.log(o * 255))  # 3.29 std: alpha below 1/255 beyond
+    # centre at pixel (13.5, 13.5), std 1 px: the diagonal tile's nearest pixel (16, 16) lies 3.54 std away
+    scene = {"means": torch.tensor([[13.5 * z / 100, 13.5 * z / 100, z]]), "log_radii": torch.tensor([math.log(z / 100)]),
+             "opacity_logits": torch.tensor([math.log(o / (1 - o))]), "colors": torch.ones(1, 3),
+             "features": torch.zeros(1, 0)}
+    assert 13.5 + extent > 16 and math.hypot(2.5, 2.5) > extent
+    st = _bin(scene, cam, settings)
+    assert st.tile_rect.numpy()[0].tolist() == [0, 0, 2, 2] and st.tile_count.numpy()[0] == 3
+    starts, ends = st.tile_start.numpy(), st.tile_end.numpy()
+    assert (ends - starts).tolist() == [1, 1, 1, 0]  # tiles 0, 1, 2 hold it; tile 3 (the diagonal) does not
+    out = render(**scene, w2c=torch.eye(4), intrinsics=cam, settings=settings)
+    assert float(out.silhouette[16:, 16:].max()) == 0.0 and float(out.silhouette[:16, 16:].max()) > 0.0
+
+
+@pytest.mark.parametrize("tile", [4, 16])
+def test_every_binned_tile_has_a_pixel_the_gaussian_reaches(tile):
+    """No Gaussian-tile pair is emitted where the Gaussian stays below min_alpha at every pixel
+    centre of the tile (the pairs the raster kernels would test and skip), and the render still
+    matches the reference."""
+    scene = random_scene(21, n=200, c=0)
+    settings = RenderSettings(tile_size=tile)
+    st = _bin(scene, K, settings)
+    m = int(st.tile_count.numpy().sum())
+    ids = st.sorted_ids.numpy()[:m]
+    keys_tile = np.repeat(np.arange(st.tiles_x * st.tiles_y), st.tile_end.numpy() - st.tile_start.numpy())
+    assert len(keys_tile) == m
+    xy, inv_sigma, opacity = st.xy.numpy()[ids], st.inv_sigma.numpy()[ids], st.opacity.numpy()[ids]
+    ty, tx = np.divmod(keys_tile, st.tiles_x)
+    best = np.full(m, np.inf)
+    for oy in range(tile):
+        for ox in range(tile):
+            d2 = ((tx * tile + ox - xy[:, 0]) * inv_sigma[:, 0]) ** 2 + ((ty * tile + oy - xy[:, 1]) * inv_sigma[:, 1]) ** 2
+            best = np.minimum(best, d2)
+    alpha = opacity * np.exp(-0.5 * best)
+    assert alpha.min() >= settings.min_alpha * (1 - 1e-3)
+    assert_forward_matches(scene, torch.eye(4), settings)
