@@ -1,4 +1,6 @@
-"""Tile binning: one (tile id, depth) key per Gaussian-tile overlap, sorted once.
+"""Tile binning: one (tile id, depth) key per Gaussian-tile overlap, sorted once. A Gaussian
+overlaps the tiles of its bounding rectangle where its alpha reaches min_alpha at some pixel
+centre (projection.tile_touched; project_gaussians counts them, emit_tile_keys emits them).
 
 The number of overlaps M is known only on the device (the last entry of the inclusive scan of
 the per-Gaussian tile counts). The sort buffers hold a host-chosen ``capacity``: the exact M when
