@@ -30,6 +30,13 @@ import torch
 import warp as wp
 
 
+def can_replay(settings, budget) -> bool:
+    """Whether a loop that renders with ``settings`` (RenderSettings) and ``budget``
+    (IntersectionBudget or None) may replay its iterations: graphs on, and the renders' buffers
+    shared by the budget (an exactly sized render reads its size on the host)."""
+    return bool(settings.cuda_graphs) and budget is not None and budget.buffers is not None
+
+
 @functools.lru_cache(maxsize=None)
 def _capture_stream(device: torch.device) -> tuple[torch.cuda.Stream, wp.Stream]:
     """A side stream for captures (the legacy default stream cannot capture), as torch and Warp see it."""

@@ -15,7 +15,7 @@ import torch
 from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
-from stamics_warp.graphs import StepGraph
+from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_ssim
 from stamics_warp.render import RenderSettings, render, render_map, run_with_budget
@@ -154,9 +154,7 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
         loss.backward()
         opt.step()
 
-    # a replay needs the renders' buffers shared (an exactly sized render reads its size on the host)
-    iteration = StepGraph(step, gmap.means.device,
-                          enabled=settings.cuda_graphs and budget is not None and budget.buffers is not None)
+    iteration = StepGraph(step, gmap.means.device, enabled=can_replay(settings, budget))
     loaded = len(frames) - 1
     for _ in range(iters):
         index = int(torch.randint(0, len(frames), (1,), generator=generator))

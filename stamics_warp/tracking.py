@@ -24,7 +24,7 @@ from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.exposure import expose, identity_exposure
 from stamics_warp.gaussians import GaussianMap
-from stamics_warp.graphs import StepGraph
+from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.losses import fused_tracking_loss
 from stamics_warp.render import RenderSettings, render_map, run_with_budget
 
@@ -256,9 +256,7 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
         loss.backward()
         opt.step()
 
-    # a replay needs the renders' buffers shared (an exactly sized render reads its size on the host)
-    iteration = StepGraph(step, device,
-                          enabled=settings.cuda_graphs and budget is not None and budget.buffers is not None)
+    iteration = StepGraph(step, device, enabled=can_replay(settings, budget))
     stop = None
     for it in range(1, cfg.iters + 1):
         iteration()

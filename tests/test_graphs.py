@@ -167,3 +167,13 @@ def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
 def test_cuda_graphs_is_a_render_config_key():
     assert load_config("default").render.settings().cuda_graphs is True
     assert load_config("default", ["render.cuda_graphs=false"]).render.settings().cuda_graphs is False
+
+
+def test_only_loops_with_shared_render_buffers_replay():
+    from stamics_warp.render import IntersectionBudget
+
+    on, off = RenderSettings(), RenderSettings(cuda_graphs=False)
+    assert graphs.can_replay(on, IntersectionBudget(reuse_buffers=True))
+    assert not graphs.can_replay(on, IntersectionBudget())  # its renders allocate their own arrays
+    assert not graphs.can_replay(on, None)  # exactly sized renders read their size on the host
+    assert not graphs.can_replay(off, IntersectionBudget(reuse_buffers=True))
