@@ -33,6 +33,7 @@ def alpha_extent_sq(o: float, min_alpha: float):
     """(d / sigma)^2 beyond which o exp(-(d / sigma)^2 / 2) is below min_alpha."""
     return 2.0 * wp.log(o / min_alpha)
 
+
 @wp.kernel
 def project_gaussians(
     means: wp.array(dtype=wp.vec3),  # [N]

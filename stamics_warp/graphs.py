@@ -16,8 +16,9 @@ A captured step replays the same launches on the same memory, so it must
 - not synchronise with the host (no ``.item()``, ``.tolist()``, ``bool(tensor)``: the loops read
   their results every few iterations, outside the step), and use a capturable optimiser
   (``torch.optim.Adam(..., capturable=True)``).
-The first call runs eagerly (it allocates the buffers, Adam's state and the budget's capacity),
-the second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every
+The first call runs eagerly (it allocates the buffers, Adam's state and the budget's capacity)
+and is told so (``step(first=True)``: the place for host-side work such as input checks), the
+second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every
 call runs eagerly: the results are the same either way (tests/test_graphs.py).
 """
 from __future__ import annotations
@@ -48,13 +49,13 @@ class StepGraph:
     """Runs ``step`` (one optimisation iteration) eagerly once, then as the replay of a CUDA graph.
 
     Args:
-        step: the iteration; called with no arguments, its results left in place (see the module
-            docstring for what it may do).
+        step: the iteration, ``step(first)``: ``first`` is True on the first call only, the eager one
+            that may synchronise; its results are left in place (see the module docstring).
         device: where it runs; graphs are used on CUDA only.
         enabled: False runs every call eagerly (for comparisons, or a step that cannot be captured).
     """
 
-    def __init__(self, step: Callable[[], None], device: torch.device, enabled: bool = True):
+    def __init__(self, step: Callable[[bool], None], device: torch.device, enabled: bool = True):
         self._step = step
         self.device = torch.device(device)
         self.enabled = enabled and self.device.type == "cuda"
@@ -66,10 +67,10 @@ class StepGraph:
     def __call__(self) -> None:
         self._calls += 1
         if not self.enabled or self._calls == 1:
-            self._step()
+            self._step(self._calls == 1)
             return
         if self._graph is None and not self._capture():
-            self._step()  # the capture failed (warned): eager from here on
+            self._step(False)  # the capture failed (warned): eager from here on
             return
         self._graph.replay()
         self.replays += 1
@@ -84,7 +85,7 @@ class StepGraph:
                 try:
                     wp.capture_begin(stream=warp_stream, external=True, force_module_load=False)
                     try:
-                        self._step()
+                        self._step(False)
                     finally:
                         self._warp_graph = wp.capture_end(stream=warp_stream)
                 finally:

@@ -141,13 +141,11 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
     frame_w2c = frames[-1].w2c.clone()  # [4, 4]
     last_loss = torch.full((), float("nan"), device=gmap.means.device)
     unchecked = dataclasses.replace(settings, check_inputs=False)
-    calls = 0
 
-    def step():
-        nonlocal calls
-        calls += 1  # inputs checked (a host sync) in the first, eager iteration only
+    def step(first: bool):
+        # inputs checked (a host sync) in the first, eager iteration only
         out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
-                     params["features"], frame_w2c, intrinsics, settings if calls == 1 else unchecked, budget)
+                     params["features"], frame_w2c, intrinsics, settings if first else unchecked, budget)
         loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
         last_loss.copy_(loss.detach())
         opt.zero_grad(set_to_none=True)

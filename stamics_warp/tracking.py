@@ -233,12 +233,12 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
     weights = None
     unchecked = dataclasses.replace(settings, check_inputs=False)
 
-    def step():
+    def step(first: bool):
         nonlocal weights
         w2c = pose_matrix(q, t)  # normalises q itself
         # inputs checked (a host sync) in the first, eager iteration only
-        out = render_map(frozen, w2c, intrinsics, settings if weights is None else unchecked, budget)
-        if weights is None:  # the first iteration
+        out = render_map(frozen, w2c, intrinsics, settings if first else unchecked, budget)
+        if first:
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).

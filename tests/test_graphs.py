@@ -32,7 +32,7 @@ def _counting_step(x: torch.Tensor):
     wp.init()
     wx = wp.from_torch(x)
 
-    def step():
+    def step(first: bool):
         x.add_(1.0)
         wp.launch(_add_one, dim=x.numel(), inputs=[wx], device=str(wx.device))
 
@@ -63,7 +63,7 @@ def test_a_step_that_syncs_falls_back_to_eager_with_a_warning():
     x = torch.zeros(4, device="cuda")
     seen = []
 
-    def step():
+    def step(first: bool):
         x.add_(1.0)
         seen.append(float(x[0]))  # a host read: cannot be captured
 
