@@ -4,21 +4,18 @@ step that cannot be captured falls back to eager steps with a warning."""
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import pytest
 import torch
 import warp as wp
 
 from stamics_warp import graphs, mapping, tracking
-from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.config import MappingConfig, TrackingConfig, load_config
-from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.render import RenderSettings, render_map
+from test_tracking import K, small_motion, wall_map  # the tracking tests' scene, on CUDA here
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
-K = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
 
 
 @wp.kernel
@@ -88,28 +85,12 @@ def _recording_step_graphs(monkeypatch, module) -> list:
     return made
 
 
-def _wall_map(device: str, seed: int = 0) -> GaussianMap:
-    g = torch.Generator().manual_seed(seed)
-    ys, xs = torch.meshgrid(torch.linspace(-0.9, 0.9, 40), torch.linspace(-1.2, 1.2, 52), indexing="ij")
-    z = 2.0 + 0.2 * torch.sin(3 * xs) * torch.cos(2 * ys)
-    pts = torch.stack([xs, ys, z], -1).reshape(-1, 3)
-    colors = torch.rand(pts.shape[0], 3, generator=g)
-    return GaussianMap.from_points(pts.to(device), colors.to(device), torch.full((pts.shape[0],), 0.04, device=device),
-                                   opacity=0.9)
-
-
-def _motion(dx: float, angle: float, device: str) -> torch.Tensor:
-    half = angle / 2
-    return pose_matrix(torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0], device=device),
-                       torch.tensor([dx, 0.01, 0.0], device=device))
-
-
 @CUDA
 @pytest.mark.parametrize("exposure", [False, True])
 def test_tracking_with_graphs_matches_tracking_without(monkeypatch, exposure):
     made = _recording_step_graphs(monkeypatch, tracking)
-    gmap = _wall_map("cuda")
-    gt = _motion(0.03, 0.02, "cuda")
+    gmap = wall_map().to("cuda")
+    gt = small_motion(0.03, 0.02).to("cuda")
     out = render_map(gmap, gt, K)
     rgb, depth = out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach()
     # A short fixed run: the order of float atomics differs from run to run, and over many
@@ -136,8 +117,8 @@ def test_tracking_with_graphs_matches_tracking_without(monkeypatch, exposure):
 @CUDA
 def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
     made = _recording_step_graphs(monkeypatch, mapping)
-    truth = _wall_map("cuda", seed=1)
-    poses = [torch.eye(4, device="cuda"), _motion(0.05, 0.03, "cuda"), _motion(-0.04, -0.02, "cuda")]
+    truth = wall_map(1).to("cuda")
+    poses = [torch.eye(4, device="cuda"), small_motion(0.05, 0.03).to("cuda"), small_motion(-0.04, -0.02).to("cuda")]
     frames = []
     for i, w2c in enumerate(poses):
         out = render_map(truth, w2c, K)
@@ -146,7 +127,7 @@ def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
     cfg = MappingConfig(iters=40, lr_colors=0.02)
     results = {}
     for use_graphs in (True, False):
-        gmap = _wall_map("cuda", seed=2)  # the same geometry, other colours: mapping has work to do
+        gmap = wall_map(2).to("cuda")  # the same geometry, other colours: mapping has work to do
         res = mapping.map_frames(gmap, frames, K, cfg, dataclasses.replace(settings, cuda_graphs=use_graphs),
                                  torch.Generator().manual_seed(0))
         results[use_graphs] = (gmap, res)
@@ -160,7 +141,7 @@ def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
         g_out, e_out = render_map(g_map, kf.w2c, K), render_map(e_map, kf.w2c, K)
         assert (g_out.color - e_out.color).abs().mean() < 2e-3
         assert (g_out.depth - e_out.depth).abs().mean() < 2e-3
-        before_err = (render_map(_wall_map("cuda", seed=2), kf.w2c, K).color - kf.rgb).abs().mean()
+        before_err = (render_map(wall_map(2).to("cuda"), kf.w2c, K).color - kf.rgb).abs().mean()
         assert (g_out.color - kf.rgb).abs().mean() < 0.5 * before_err  # it did optimise
 
 
