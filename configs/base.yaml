@@ -34,3 +34,10 @@ densify:
   depth_error_factor: 50.0
 output:
   checkpoint_every: 5
+semantics:
+  # The map carries 16 semantic channels per Gaussian, trained on the front end's instance ids
+  # (docs/semantics.md); --set semantics.enabled=false is the geometry-only baseline.
+  enabled: true
+  channels: 16
+  segmenter: rgbd
+  encoder: handcrafted

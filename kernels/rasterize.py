@@ -75,19 +75,20 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
     def pair_backward(
         q: wp.vec4, dx: float, dy: float, gauss: float, a_raw: float, a: float, alpha_max: float,
         val: vecF, d: float, T: float, behind: vecF, behind_d: float,
-        gC: vecF, gD: float, gA: float, T_final: float,
+        gC: vecF, gG: vecF, gD: float, gA: float, T_final: float,
     ):
         """One used Gaussian-pixel pair of the backward, walking back to front.
 
         Returns T, behind, behind_d updated past this Gaussian and its gradients (colour and
-        features, depth, opacity, centre, sigma)."""
+        features, depth, opacity, centre, sigma). ``gG`` is ``gC`` as the geometry sees it (the
+        feature channels zeroed when their loss must not move the Gaussians)."""
         inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
         T_in = T * inv_om  # transmittance in front of this Gaussian
         w = a * T_in
         g_val = w * gC
         g_d = w * gD
         # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
-        g_a = wp.dot(T_in * val - behind * inv_om, gC) + (T_in * d - behind_d * inv_om) * gD
+        g_a = wp.dot(T_in * val - behind * inv_om, gG) + (T_in * d - behind_d * inv_om) * gD
         g_a += gA * T_final * inv_om
         g_o = float(0.0)
         g_xy = wp.vec2()
@@ -138,6 +139,16 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         out_depth_sq[pix] = acc_d2
         out_transmittance[pix] = T
         out_last[pix] = last
+
+    @wp.func
+    def geometry_view(gC: vecF, feature_geometry: int):
+        """The pixel's value gradient as the geometry gradients see it: the colour channels, and
+        the feature channels unless ``feature_geometry`` is 0."""
+        gG = gC
+        if feature_geometry == 0:
+            for ch in range(3, NUM_CHANNELS):
+                gG[ch] = 0.0
+        return gG
 
     @wp.func
     def load_pixel_gradients(
@@ -229,6 +240,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         min_alpha: float,
         alpha_max: float,
         want_appearance: int,  # 0: skip colour/feature/opacity gradients (tracking needs none)
+        feature_geometry: int,  # 0: the feature channels' gradients do not reach the geometry
         out_transmittance: wp.array(dtype=float),  # [H * W] final T
         out_last: wp.array(dtype=wp.int32),  # [H * W] one past the last Gaussian used
         grad_values: wp.array(dtype=vecF),  # [H * W] d loss / d (colour, features)
@@ -253,6 +265,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         fpy = float(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
+        gG = geometry_view(gC, feature_geometry)
         T = T_final
         behind = vecF()  # sum over later Gaussians of w_j c_j
         behind_d = float(0.0)
@@ -270,7 +283,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             if used:
                 T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
                     q, dx, dy, gauss, a_raw, a, alpha_max, values[g], depth[g], T, behind, behind_d,
-                    gC, gD, gA, T_final)
+                    gC, gG, gD, gA, T_final)
             k -= 1
             write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
                                  grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
@@ -358,6 +371,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         min_alpha: float,
         alpha_max: float,
         want_appearance: int,
+        feature_geometry: int,
         out_transmittance: wp.array(dtype=float),
         out_last: wp.array(dtype=wp.int32),
         grad_values: wp.array(dtype=vecF),
@@ -380,6 +394,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         fpy = float(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
+        gG = geometry_view(gC, feature_geometry)
         T = T_final
         behind = vecF()
         behind_d = float(0.0)
@@ -405,7 +420,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                 if used:
                     T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
                         q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], batch_depth[i], T, behind, behind_d,
-                        gC, gD, gA, T_final)
+                        gC, gG, gD, gA, T_final)
                 write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
                                      grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             hi = lo

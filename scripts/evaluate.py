@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         state, _ = load_checkpoint(out / CHECKPOINT_NAME, device)
         ds = open_sequence(cfg, args.data, progress=not args.no_progress)
         metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress=not args.no_progress,
-                               exposures=state.exposures)
+                               exposures=state.exposures, codes=state.instance_codes())
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

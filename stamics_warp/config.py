@@ -166,7 +166,10 @@ class MappingConfig:
         keyframe_every: add a keyframe every this many frames.
         window: frames optimised together: the current one plus the best-overlapping keyframes.
         overlap_samples: pixels sampled for keyframe overlap.
-        lr_means, lr_colors, lr_opacity, lr_log_radii, lr_features: Adam learning rates.
+        lr_means, lr_colors, lr_opacity, lr_log_radii, lr_features: Adam learning rates
+            (lr_features, of the semantic channels, is high because a relabelled Gaussian must
+            cross from one unit code to another within a window's consistency iterations: 0.005
+            left them where they were, docs/semantics.md).
         depth_weight, color_weight, ssim_weight: depth L1 + color_weight * ((1 - s) L1 + s (1 - SSIM)).
             Depth is the silhouette-normalised rendered depth.
         silhouette_weight: weight of mean(1 - silhouette) over valid-depth pixels, which keeps
@@ -186,7 +189,7 @@ class MappingConfig:
     lr_colors: float = 2.5e-3
     lr_opacity: float = 0.05
     lr_log_radii: float = 1e-3
-    lr_features: float = 5e-3
+    lr_features: float = 0.1
     depth_weight: float = 1.0
     color_weight: float = 0.5
     ssim_weight: float = 0.2

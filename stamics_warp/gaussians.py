@@ -30,6 +30,7 @@ class GaussianMap:
         instance_ids: [N] int64 instance id per Gaussian, -1 where unknown.
         class_ids: [N] int64 class id per Gaussian, -1 where unknown.
         class_names: class id -> name.
+        instance_names: instance id -> name (the USD export's instance labels).
     """
 
     means: torch.Tensor
@@ -40,6 +41,7 @@ class GaussianMap:
     instance_ids: torch.Tensor
     class_ids: torch.Tensor
     class_names: dict[int, str] = field(default_factory=dict)
+    instance_names: dict[int, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -123,26 +125,25 @@ class GaussianMap:
         return GaussianMap(
             **{name: getattr(self, name)[keep].detach().clone() for name in PARAM_NAMES},
             instance_ids=self.instance_ids[keep].clone(), class_ids=self.class_ids[keep].clone(),
-            class_names=dict(self.class_names),
+            class_names=dict(self.class_names), instance_names=dict(self.instance_names),
         )
 
     def concat(self, other: "GaussianMap") -> "GaussianMap":
         if other.num_features != self.num_features:
             raise ValueError(f"cannot join maps with {self.num_features} and {other.num_features} feature channels")
-        names = dict(self.class_names)
-        names.update(other.class_names)
+        names = {**self.class_names, **other.class_names}
         return GaussianMap(
             **{n: torch.cat([getattr(self, n).detach(), getattr(other, n).detach().to(self.device)]) for n in PARAM_NAMES},
             instance_ids=torch.cat([self.instance_ids, other.instance_ids.to(self.device)]),
             class_ids=torch.cat([self.class_ids, other.class_ids.to(self.device)]),
-            class_names=names,
+            class_names=names, instance_names={**self.instance_names, **other.instance_names},
         )
 
     def to(self, device: str | torch.device) -> "GaussianMap":
         return GaussianMap(
             **{n: getattr(self, n).detach().to(device) for n in PARAM_NAMES},
             instance_ids=self.instance_ids.to(device), class_ids=self.class_ids.to(device),
-            class_names=dict(self.class_names),
+            class_names=dict(self.class_names), instance_names=dict(self.instance_names),
         )
 
     # ----------------------------------------------------------------- numpy / io
@@ -164,6 +165,7 @@ class GaussianMap:
             **{n: getattr(self, n).detach().cpu() for n in PARAM_NAMES},
             "instance_ids": self.instance_ids.cpu(), "class_ids": self.class_ids.cpu(),
             "class_names": dict(self.class_names),
+            "instance_names": dict(self.instance_names),
         }
 
     @staticmethod
@@ -179,6 +181,7 @@ class GaussianMap:
                 instance_ids=torch.as_tensor(state["instance_ids"]).long().to(device),
                 class_ids=torch.as_tensor(state["class_ids"]).long().to(device),
                 class_names={int(k): str(v) for k, v in state.get("class_names", {}).items()},
+                instance_names={int(k): str(v) for k, v in state.get("instance_names", {}).items()},
             )
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from None
@@ -192,7 +195,7 @@ class GaussianMap:
         if not path.is_file():
             raise FileNotFoundError(f"Gaussian map checkpoint not found: {path}")
         try:
-            state = torch.load(str(path), map_location="cpu", weights_only=False)
+            state = torch.load(str(path), map_location="cpu", weights_only=True)  # data, never code
         except Exception as exc:  # torch raises several types for corrupt files
             raise ValueError(f"{path}: cannot read Gaussian map checkpoint ({type(exc).__name__}: {exc})") from None
         if isinstance(state, dict) and "map" in state:  # a SLAM checkpoint holds the map under "map"

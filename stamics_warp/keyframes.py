@@ -7,10 +7,14 @@ keyframe k's image (20 px border, in front of the camera).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from stamics_warp.camera import Intrinsics
+
+if TYPE_CHECKING:
+    from stamics_warp.semantics.map_semantics import SemanticTarget
 
 BORDER_PX = 20
 
@@ -23,12 +27,15 @@ class Keyframe:
         index: frame index in the sequence.
         w2c: [4, 4] estimated world-to-camera.
         rgb: [H, W, 3]; depth: [H, W] (on the map's device).
+        target: its semantic target (shared with stamics_warp.semantics.map_semantics, which
+            replaces it with S_updated when the frame's window closes), or None.
     """
 
     index: int
     w2c: torch.Tensor
     rgb: torch.Tensor
     depth: torch.Tensor
+    target: SemanticTarget | None = None
 
 
 def backproject(depth: torch.Tensor, intrinsics: Intrinsics, pixels: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,10 @@
 Mapping optimises every Gaussian parameter with the poses fixed, one frame per iteration drawn
 from the current frame and its selected keyframes. Loss (SplaTAM's, see ``mapping_loss``): depth
 L1 + w_c ((1 - s) L1 + s (1 - SSIM)) on colour, no silhouette mask, plus a coverage term that
-keeps observed surfaces opaque; depth terms are means over valid-depth pixels.
+keeps observed surfaces opaque; depth terms are means over valid-depth pixels. With semantics
+(``SemanticLoss``), the paper's semantic terms join it: w_s L1(S, code(target)) on pixels with
+a target and silhouette above 0.99, plus w_sc L1(S, code(S_updated)) (L_sc) on frames whose
+target is S_updated (``semantic_l1``).
 """
 from __future__ import annotations
 
@@ -18,7 +21,8 @@ from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_ssim
-from stamics_warp.render import RenderSettings, render, render_map, run_with_budget
+from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
+from stamics_warp.semantics.codes import InstanceCodes
 
 
 def gaussians_from_pixels(
@@ -31,8 +35,10 @@ def gaussians_from_pixels(
     opacity: float,
     radius_scale: float,
     num_features: int,
+    features_image: torch.Tensor | None = None,  # [H, W, C]
 ) -> GaussianMap:
-    """One Gaussian per selected valid-depth pixel (every ``pixel_stride``-th in x and y)."""
+    """One Gaussian per selected valid-depth pixel (every ``pixel_stride``-th in x and y); its
+    semantic channels are its pixel's in ``features_image`` (zeros without one)."""
     keep = mask & (depth > 0)
     if pixel_stride > 1:
         grid = torch.zeros_like(keep)
@@ -46,26 +52,35 @@ def gaussians_from_pixels(
     focal = 0.5 * (intrinsics.fx + intrinsics.fy)
     radii = radius_scale * pixel_stride * pts_cam[:, 2] / focal
     colors = rgb[yx[:, 0], yx[:, 1]]
-    return GaussianMap.from_points(pts, colors, radii, opacity=opacity, num_features=num_features)
+    features = None
+    if features_image is not None:
+        if features_image.shape != (*depth.shape, num_features):
+            raise ValueError(f"features_image must be [H, W, {num_features}], got {list(features_image.shape)}")
+        features = features_image[yx[:, 0], yx[:, 1]]
+    return GaussianMap.from_points(pts, colors, radii, opacity=opacity, num_features=num_features, features=features)
 
 
-def initial_map(rgb, depth, w2c, intrinsics: Intrinsics, cfg: InitConfig, num_features: int = 0) -> GaussianMap:
-    """The map made from the first frame."""
+def initial_map(rgb, depth, w2c, intrinsics: Intrinsics, cfg: InitConfig, num_features: int = 0,
+                features_image: torch.Tensor | None = None) -> GaussianMap:
+    """The map made from the first frame (``features_image`` [H, W, C]: its pixels' semantic codes)."""
     return gaussians_from_pixels(rgb, depth, w2c, intrinsics, torch.ones_like(depth, dtype=torch.bool),
-                                 cfg.pixel_stride, cfg.opacity, cfg.radius_scale, num_features)
+                                 cfg.pixel_stride, cfg.opacity, cfg.radius_scale, num_features, features_image)
 
 
 def densify(
     gmap: GaussianMap, rgb, depth, w2c, intrinsics: Intrinsics, cfg: DensifyConfig, init: InitConfig,
-    settings: RenderSettings,
+    settings: RenderSettings, features_image: torch.Tensor | None = None, render_out: RenderOutput | None = None,
 ) -> tuple[GaussianMap, int]:
     """Add Gaussians where the map is thin (low silhouette) or observed depth is in front of it.
 
+    Args:
+        features_image: [H, W, C] the semantic codes new Gaussians start with (their pixel's).
+        render_out: the map already rendered at ``w2c`` (saves a render).
     Returns:
         (new map, number of Gaussians added)
     """
     with torch.no_grad():
-        out = render_map(gmap, w2c, intrinsics, settings)
+        out = render_out if render_out is not None else render_map(gmap, w2c, intrinsics, settings)
         err = (out.depth - depth).abs()
         valid = depth > 0
         median = err[valid].median() if bool(valid.any()) else torch.tensor(0.0, device=depth.device)
@@ -74,7 +89,7 @@ def densify(
         if not bool(mask.any()):
             return gmap, 0
         new = gaussians_from_pixels(rgb, depth, w2c, intrinsics, mask, cfg.pixel_stride, init.opacity,
-                                    init.radius_scale, gmap.num_features)
+                                    init.radius_scale, gmap.num_features, features_image)
     return gmap.concat(new), len(new)
 
 
@@ -97,6 +112,46 @@ def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig
     return loss
 
 
+def semantic_l1(features: torch.Tensor, silhouette: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor,
+                silhouette_threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The semantic L1 of a render: sum over pixels p with a target and silhouette above the
+    threshold of mean_c |S_pc - T_pc|, and the number of those pixels.
+
+    Args:
+        features: [H, W, C] rendered S; silhouette: [H, W] (its mask is taken detached).
+        target: [H, W, C] target codes; has_target: [H, W] bool.
+    Returns:
+        (0-dim sum, 0-dim count), both on the device (no host sync).
+    """
+    mask = (has_target & (silhouette.detach() > silhouette_threshold)).float()
+    per_pixel = (features - target).abs().mean(-1)
+    return (per_pixel * mask).sum(), mask.sum()
+
+
+@dataclass
+class SemanticLoss:
+    """The semantic terms of mapping (see the module docstring).
+
+    Attributes:
+        codes: the instances' codes (targets are encoded with them).
+        map_weight: weight of the semantic L1 (the paper's 1.5).
+        consistency_weight: added on frames whose target is S_updated (L_sc, the paper's 2).
+        silhouette_threshold: pixels covered less carry no semantic loss.
+        every: the semantic term enters every this-many-th iteration (the others skip the channels).
+    """
+
+    codes: InstanceCodes
+    map_weight: float = 1.5
+    consistency_weight: float = 2.0
+    silhouette_threshold: float = 0.99
+    every: int = 1
+
+    def frame_weight(self, kf: Keyframe) -> float:
+        if kf.target is None:
+            return 0.0
+        return self.map_weight + (self.consistency_weight if kf.target.updated else 0.0)
+
+
 @dataclass
 class MappingResult:
     loss: float
@@ -111,15 +166,28 @@ def map_frames(
     settings: RenderSettings,
     generator: torch.Generator,
     iters: int | None = None,
+    semantics: SemanticLoss | None = None,
+    in_order: bool = False,
+    features_only: bool = False,
 ) -> MappingResult:
     """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
-    ``iters`` iterations (default ``cfg.iters``)."""
+    ``iters`` iterations (default ``cfg.iters``).
+
+    Args:
+        semantics: the semantic terms (frames' targets are their ``Keyframe.target``), or None.
+        in_order: visit the frames in turn, every iteration with the semantic terms (the
+            consistency iterations over a closed window), instead of drawing one at random.
+        features_only: step the semantic channels only, the geometry and colours stay (the
+            consistency iterations when the semantic terms may not move the geometry: extra
+            iterations over a window's frames alone cost TUM 1.1 dB PSNR, measured).
+    """
     iters = cfg.iters if iters is None else iters
     rng_state = generator.get_state()
 
     def series(budget):
         generator.set_state(rng_state)  # a rerun after an overflow draws the same keyframes
-        return _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget)
+        return _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget, semantics, in_order,
+                             features_only)
 
     params, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
     for name in PARAM_NAMES:
@@ -127,42 +195,68 @@ def map_frames(
     return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
 
 
-def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, generator, iters: int, budget):
+def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, generator, iters: int, budget,
+                  semantics: SemanticLoss | None = None, in_order: bool = False, features_only: bool = False):
+    if features_only and semantics is None:
+        raise ValueError("features_only mapping needs the semantic terms")
     params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
     lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
            "colors": cfg.lr_colors, "features": cfg.lr_features}
     cuda = gmap.means.is_cuda
-    opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in PARAM_NAMES if params[n].numel()], eps=1e-15,
+    trained = ["features"] if features_only else PARAM_NAMES
+    opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()], eps=1e-15,
                            fused=cuda, capturable=cuda)
     # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
     # the iteration replays as one CUDA graph on CUDA (StepGraph) whichever frame it maps.
     frame_rgb = frames[-1].rgb.clone()  # [H, W, 3]
     frame_depth = frames[-1].depth.clone()  # [H, W]
     frame_w2c = frames[-1].w2c.clone()  # [4, 4]
-    last_loss = torch.full((), float("nan"), device=gmap.means.device)
+    device = gmap.means.device
+    last_loss = torch.full((), float("nan"), device=device)
     unchecked = dataclasses.replace(settings, check_inputs=False)
+    if semantics is not None:
+        lut, table = semantics.codes.lookup(device)  # [max_id + 1], [1 + K, C]
 
-    def step(first: bool):
+        def target_ids(kf: Keyframe) -> torch.Tensor:
+            return kf.target.ids if kf.target is not None else torch.zeros_like(kf.depth, dtype=torch.int64)
+
+        frame_ids = target_ids(frames[-1]).clone()  # [H, W] int64
+        frame_weight = torch.tensor(semantics.frame_weight(frames[-1]), device=device)  # 0-dim
+
+    def step(first: bool, semantic: bool):
         # inputs checked (a host sync) in the first, eager iteration only
         out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
-                     params["features"], frame_w2c, intrinsics, settings if first else unchecked, budget)
+                     params["features"] if semantic else None, frame_w2c, intrinsics, settings if first else unchecked,
+                     budget)
         loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
+        if semantic:
+            total, count = semantic_l1(out.features, out.silhouette, table[lut[frame_ids]], frame_ids > 0,
+                                       semantics.silhouette_threshold)
+            loss = loss + frame_weight * total / count.clamp_min(1.0)
         last_loss.copy_(loss.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    iteration = StepGraph(step, gmap.means.device, enabled=can_replay(settings, budget))
+    replay = can_replay(settings, budget)
+    plain = StepGraph(lambda first: step(first, False), device, enabled=replay)
+    with_semantics = StepGraph(lambda first: step(first, True), device, enabled=replay) if semantics is not None else None
     loaded = len(frames) - 1
-    for _ in range(iters):
-        index = int(torch.randint(0, len(frames), (1,), generator=generator))
+    for it in range(iters):
+        index = it % len(frames) if in_order else int(torch.randint(0, len(frames), (1,), generator=generator))
         if index != loaded:
             kf = frames[index]
             frame_rgb.copy_(kf.rgb)
             frame_depth.copy_(kf.depth)
             frame_w2c.copy_(kf.w2c)
+            if semantics is not None:
+                frame_ids.copy_(target_ids(kf))
+                frame_weight.fill_(semantics.frame_weight(kf))
             loaded = index
-        iteration()
+        if with_semantics is not None and (in_order or it % semantics.every == 0):
+            with_semantics()
+        else:
+            plain()
     return params, last_loss
 
 

@@ -19,6 +19,13 @@ from stamics_warp.eval.trajectory import ate, write_tum
 from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.render import RenderSettings, render_map
+from stamics_warp.semantics.codes import InstanceCodes
+from stamics_warp.semantics.map_semantics import RENDER_MIN_SILHOUETTE, read_targets
+from stamics_warp.semantics.metrics import evaluate_sequence
+from stamics_warp.semantics.visualize import colourise, make_strip, save_strip
+
+#: Columns of the semantic strip picture.
+STRIP_FRAMES = 6
 
 
 def _lpips_model(device):
@@ -34,12 +41,18 @@ def _lpips_model(device):
 def evaluate_rendering(
     gmap: GaussianMap, ds: RGBDDataset, w2c: list[torch.Tensor], device: torch.device, every: int = 1,
     settings: RenderSettings = RenderSettings(check_inputs=False), progress: bool = True, splatam_every: int = 0,
-    exposures: list[torch.Tensor] | None = None,
+    exposures: list[torch.Tensor] | None = None, codes: InstanceCodes | None = None,
+    targets: dict[int, np.ndarray] | None = None, min_pixels: int = 64,
 ) -> tuple[dict, list[tuple[int, np.ndarray]]]:
     """Render the final map at the estimated poses and compare with the frames.
 
     With ``exposures`` ([2] per frame, estimated by tracking) each render is first shown at its
     frame's exposure (stamics_warp.exposure.expose), as the pose is its frame's estimate too.
+
+    With ``codes`` (a run with semantics) the rendered channels are decoded into instance ids
+    on every evaluated frame (``semantic_metrics``: against the data's ground-truth instances
+    where it has them, and against the frames' final targets S_updated, ``targets``), and the
+    pictures gain the semantic render and its reference.
 
     Every ``every``-th frame: PSNR and depth L1 over pixels with valid observed depth, SSIM,
     MS-SSIM and LPIPS on the whole image. Every ``splatam_every``-th frame (0: none), the
@@ -57,6 +70,7 @@ def evaluate_rendering(
     indices = list(range(0, len(w2c), max(1, every)))
     ref_indices = list(range(0, len(w2c), splatam_every)) if splatam_every > 0 else []
     picture_at = set(indices[:: max(1, len(indices) // 3)][:3]) if indices else set()
+    semantic = SemanticAccumulator(codes, targets or {}) if codes is not None else None
     for i in tqdm(sorted(set(indices) | set(ref_indices)), desc="evaluate", unit="frame", disable=not progress,
                   leave=False):
         frame = ds[i]
@@ -84,9 +98,20 @@ def evaluate_rendering(
             if model is not None:
                 ref_rows["splatam_lpips"].append(float(lpips(img * m, rgb * m, model=model)))
             ref_rows["splatam_depth_l1_cm"].append(depth_l1_cm)
+        rendered_ids = None
+        if semantic is not None and i in indices:
+            rendered_ids = semantic.add(i, out, frame.instance_ids, frame.rgb)
         if i in picture_at:
-            pictures.append((i, comparison_picture(frame.rgb, frame.depth, img.cpu().numpy(), out.depth.cpu().numpy())))
+            semantic_pair = None
+            if rendered_ids is not None:
+                reference = frame.instance_ids if frame.instance_ids is not None else semantic.targets.get(i)
+                semantic_pair = (rendered_ids, reference, "ground truth" if frame.instance_ids is not None else "S_updated")
+            pictures.append((i, comparison_picture(frame.rgb, frame.depth, img.cpu().numpy(), out.depth.cpu().numpy(),
+                                                   semantic_pair)))
     metrics = {k: (float(np.mean(v)) if v else None) for k, v in rows.items()}
+    if semantic is not None:
+        metrics.update(semantic.metrics(min_pixels))
+        pictures.append((-1, semantic.strip()))
     metrics["evaluated_frames"] = len(indices)
     if ref_indices:
         metrics.update({k: (float(np.mean(v)) if v else None) for k, v in ref_rows.items()})
@@ -101,16 +126,107 @@ def _depth_colour(depth: np.ndarray, vmax: float) -> np.ndarray:
     return img
 
 
-def comparison_picture(rgb: np.ndarray, depth: np.ndarray, rgb_render: np.ndarray, depth_render: np.ndarray) -> np.ndarray:
-    """2 x 2 BGR picture: observed / rendered colour on top, observed / rendered depth below."""
+def comparison_picture(rgb: np.ndarray, depth: np.ndarray, rgb_render: np.ndarray, depth_render: np.ndarray,
+                       semantic: tuple[np.ndarray, np.ndarray | None, str] | None = None) -> np.ndarray:
+    """BGR picture: observed / rendered colour on top, observed / rendered depth below; with
+    ``semantic`` = (rendered ids [H, W], reference ids [H, W] or None, its title) a third column
+    shows the map's instance render over the rendered colour (top) and the reference (below),
+    ids in the strip's stable colours."""
     vmax = float(np.percentile(depth[depth > 0], 99)) if (depth > 0).any() else 1.0
     top = np.concatenate([rgb, rgb_render], 1)[..., ::-1]
     top = (np.clip(top, 0, 1) * 255).astype(np.uint8)
     bottom = np.concatenate([_depth_colour(depth, vmax), _depth_colour(depth_render, vmax)], 1)
-    pic = np.concatenate([top, bottom], 0)
-    for text, (x, y) in (("observed", (5, 15)), ("rendered", (rgb.shape[1] + 5, 15))):
-        cv2.putText(pic, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    titles = [("observed", 0), ("rendered", 1)]
+    if semantic is not None:
+        ids, reference, ref_title = semantic
+        top = np.concatenate([top, colourise(ids, np.clip(rgb_render, 0, 1), alpha=0.7)[..., ::-1]], 1)
+        ref = colourise(reference, rgb, alpha=0.7)[..., ::-1] if reference is not None else np.zeros_like(top[:, :rgb.shape[1]])
+        bottom = np.concatenate([bottom, ref], 1)
+        titles += [("map instances", 2)]
+    pic = np.ascontiguousarray(np.concatenate([top, bottom], 0))
+    for text, col in titles:
+        cv2.putText(pic, text, (col * rgb.shape[1] + 5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    if semantic is not None:
+        cv2.putText(pic, semantic[2], (2 * rgb.shape[1] + 5, rgb.shape[0] + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255), 1, cv2.LINE_AA)
     return pic
+
+
+class SemanticAccumulator:
+    """The semantic figures of a run's evaluation, gathered frame by frame (definitions in
+    docs/evaluation.md).
+
+    Args:
+        codes: the run's instance codes.
+        targets: frame -> [H, W] final target ids (S_updated), as the run wrote them.
+    """
+
+    def __init__(self, codes: InstanceCodes, targets: dict[int, np.ndarray]) -> None:
+        self.codes = codes
+        self.targets = targets
+        self.rendered: dict[int, np.ndarray] = {}
+        self.gt: dict[int, np.ndarray] = {}
+        self.images: dict[int, np.ndarray] = {}
+        self.agree = 0
+        self.with_target = 0
+        self.seg_l1: list[float] = []
+
+    def add(self, i: int, out, gt: np.ndarray | None, rgb: np.ndarray) -> np.ndarray:
+        """Decode frame ``i``'s render (RenderOutput); returns its [H, W] instance ids."""
+        sil = out.silhouette
+        ids = self.codes.decode(out.features / sil.clamp_min(1e-3).unsqueeze(-1))
+        ids = torch.where(sil >= RENDER_MIN_SILHOUETTE, ids, torch.zeros_like(ids)).cpu().numpy().astype(np.int64)
+        self.rendered[i] = ids
+        if gt is not None:
+            self.gt[i] = gt
+        self.images[i] = rgb
+        target = self.targets.get(i)
+        if target is not None and target.shape == ids.shape:
+            has = target > 0
+            self.with_target += int(has.sum())
+            self.agree += int((ids[has] == target[has]).sum())
+            if bool(has.any()):
+                t = torch.from_numpy(target).to(out.features.device)
+                codes = self.codes.encode(t)
+                err = (out.features - codes).abs().mean(-1)
+                self.seg_l1.append(float(err[t > 0].mean()))
+        return ids
+
+    def metrics(self, min_pixels: int) -> dict:
+        order = sorted(self.rendered)
+        m: dict = {"semantic_instances_rendered": len({int(v) for i in order for v in np.unique(self.rendered[i]) if v})}
+        if order and len(self.gt) == len(order):
+            gts, preds = [self.gt[i] for i in order], [self.rendered[i] for i in order]
+            seq = evaluate_sequence(preds, gts, min_pixels=min_pixels)
+            every = evaluate_sequence(preds, gts, min_pixels=1)
+            m.update(semantic_miou=seq.miou, semantic_frame_miou=seq.frame_miou, semantic_consistency=seq.consistency,
+                     semantic_miou_all_pixels=every.miou, semantic_consistency_all_pixels=every.consistency,
+                     semantic_gt_instances=seq.num_gt_instances, semantic_min_pixels=min_pixels)
+        with_targets = [i for i in order if i in self.targets]
+        if with_targets:
+            seq = evaluate_sequence([self.rendered[i] for i in with_targets], [self.targets[i] for i in with_targets],
+                                    min_pixels=min_pixels)
+            m.update(semantic_agreement=self.agree / max(self.with_target, 1), semantic_target_miou=seq.miou,
+                     semantic_target_consistency=seq.consistency,
+                     seg_l1=float(np.mean(self.seg_l1)) if self.seg_l1 else None,
+                     semantic_target_frames=len(with_targets))
+            if all(i in self.gt for i in with_targets):  # the masks' own figures, for comparison with the map's
+                own = evaluate_sequence([self.targets[i] for i in with_targets], [self.gt[i] for i in with_targets],
+                                        min_pixels=min_pixels)
+                m.update(frontend_miou=own.miou, frontend_consistency=own.consistency)
+        return m
+
+    def strip(self) -> np.ndarray:
+        """RGB strip: frames across, their image, the map's instance render, S_updated and the
+        ground truth (where there is one) below: do labels stay put over time?"""
+        order = sorted(self.rendered)
+        cols = sorted({order[k] for k in np.linspace(0, len(order) - 1, min(STRIP_FRAMES, len(order))).round().astype(int)})
+        rows = [("map instance render (decoded channels)", [self.rendered[i] for i in cols])]
+        if all(i in self.targets for i in cols):
+            rows.append(("targets (S_updated)", [self.targets[i] for i in cols]))
+        if all(i in self.gt for i in cols):
+            rows.append(("ground truth", [self.gt[i] for i in cols]))
+        return make_strip([self.images[i] for i in cols], rows, cols)
 
 
 def trajectory_picture(est_c2w: np.ndarray, gt_c2w: np.ndarray | None, size: int = 600) -> np.ndarray:
@@ -138,10 +254,13 @@ def trajectory_picture(est_c2w: np.ndarray, gt_c2w: np.ndarray | None, size: int
 
 
 def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[torch.Tensor], device: torch.device,
-                 stats: list[dict], progress: bool = True, exposures: list[torch.Tensor] | None = None) -> dict:
+                 stats: list[dict], progress: bool = True, exposures: list[torch.Tensor] | None = None,
+                 codes: InstanceCodes | None = None) -> dict:
     """Compute every metric of a run and write trajectories, pictures and metrics.json.
 
     ``exposures``: the frames' estimated exposures, used only when ``cfg.tracking.exposure``.
+    ``codes``: the run's instance codes (a run with semantics): adds the semantic figures, the
+    semantic column of the pictures and ``semantics_strip.png``.
     """
     n = len(w2c)
     est_c2w = invert_poses(w2c)
@@ -160,13 +279,21 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                 metrics.update(ate_rmse_cm=100 * res.rmse_m, ate_mean_cm=100 * res.mean_m,
                                ate_median_cm=100 * res.median_m, ate_max_cm=100 * res.max_m)
     cv2.imwrite(str(out / "trajectory.png"), trajectory_picture(est_c2w, gt))
+    targets = read_targets(out, list(range(n))) if codes is not None else None
     render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, cfg.render.settings(),
                                                   progress=progress, splatam_every=cfg.output.splatam_eval_every,
-                                                  exposures=exposures if cfg.tracking.exposure else None)
+                                                  exposures=exposures if cfg.tracking.exposure else None,
+                                                  codes=codes, targets=targets, min_pixels=cfg.semantics.min_mask_area)
     metrics.update(render_metrics)
+    if codes is not None:
+        metrics["semantic_map_instances"] = int(gmap.instance_ids[gmap.instance_ids >= 0].unique().numel())
+        metrics["semantic_labelled_gaussians"] = float((gmap.instance_ids >= 0).float().mean()) if len(gmap) else 0.0
     (out / "renders").mkdir(exist_ok=True)
-    for i, pic in pictures[: cfg.output.image_frames]:
+    strip = [pic for i, pic in pictures if i < 0]
+    for i, pic in [(i, pic) for i, pic in pictures if i >= 0][: cfg.output.image_frames]:
         cv2.imwrite(str(out / "renders" / f"frame{i:06d}.png"), pic)
+    if strip:
+        save_strip(out / "semantics_strip.png", strip[0])
     if stats:
         frame_s = [s["frame_s"] for s in stats]
         # frame 0 maps for first_frame_iters: reported apart; the start-up before it as well
@@ -180,6 +307,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
     if stats and all("mapping_s" in s for s in stats):  # checkpoints of older versions lack it
         metrics.update(mapping_seconds_per_frame=float(np.mean([s["mapping_s"] for s in stats])),
                        first_frame_mapping_seconds=float(stats[0]["mapping_s"]))
+    if stats and all("semantics_s" in s for s in stats):
+        metrics["semantics_seconds_per_frame"] = float(np.mean([s["semantics_s"] for s in stats]))
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise RuntimeError(f"refusing to write non-finite metrics {bad} to {out / 'metrics.json'}")
@@ -189,7 +318,8 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
 
 def write_outputs(out: Path, cfg, ds: RGBDDataset, state, device, progress: bool) -> dict:
     """Evaluate and export at the end of a run."""
-    metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress, state.exposures)
+    metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress, state.exposures,
+                           codes=state.instance_codes())
     est_c2w = invert_poses(state.w2c)
     from stamics_warp.export import export_scene
 

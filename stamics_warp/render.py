@@ -48,6 +48,8 @@ class RenderSettings:
         cuda_graphs: the tracking and mapping loops replay each iteration after their first as a
             CUDA graph (stamics_warp.graphs.StepGraph) on CUDA; False launches every operation
             from the host each iteration. No effect on the CPU or on a single render.
+        feature_geometry_grad: a loss on the feature channels moves the Gaussians' geometry
+            (centres, radii, opacities) too; False lets it reach the feature channels only.
     """
 
     near: float = 0.01
@@ -59,6 +61,7 @@ class RenderSettings:
     tile_size: int | None = None
     staged: bool | None = None
     cuda_graphs: bool = True
+    feature_geometry_grad: bool = True
 
     def __post_init__(self):
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:
@@ -330,7 +333,7 @@ def raster_forward(
         st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=True)
         st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=True)
     else:
-        st.out_values = _array(pool, "out_values", p, vecF, device, zero=False)
+        st.out_values = _array(pool, f"out_values{st.num_channels}", p, vecF, device, zero=False)
         st.out_depth = _array(pool, "out_depth", p, float, device, zero=False)
     st.out_depth_sq = _array(pool, "out_depth_sq", p, float, device, zero=False)
     st.out_transmittance = _array(pool, "out_transmittance", p, float, device, zero=False)
@@ -378,7 +381,7 @@ def raster_backward(
     # are accumulated with atomics (or stay zero when nothing is drawn)
     pool = st.pool
     out = {
-        "values": _array(pool, "grad_values", n, vecF, device, zero=True),
+        "values": _array(pool, f"grad_values{st.num_channels}", n, vecF, device, zero=True),
         "means": _array(pool, "grad_means", n, wp.vec3, device, zero=not drawn),
         "log_radii": _array(pool, "grad_log_radii", n, float, device, zero=not drawn),
         "opacity_logits": _array(pool, "grad_opacity_logits", n, float, device, zero=not drawn),
@@ -395,7 +398,8 @@ def raster_backward(
         st, bwd,
         inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
-                int(want_appearance), st.out_transmittance, st.out_last, grad_values, grad_depth, grad_alpha],
+                int(want_appearance), int(st.settings.feature_geometry_grad), st.out_transmittance, st.out_last,
+                grad_values, grad_depth, grad_alpha],
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
     )
     wp.launch(

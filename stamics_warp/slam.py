@@ -21,12 +21,16 @@ from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_datase
 from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
-from stamics_warp.mapping import densify, initial_map, map_frames, map_is_finite, prune
-from stamics_warp.render import check_render_inputs
-from stamics_warp.tracking import constant_velocity, track_frame
+from stamics_warp.mapping import SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
+from stamics_warp.render import check_render_inputs, render_map
+from stamics_warp.semantics.codes import InstanceCodes
+from stamics_warp.semantics.map_semantics import MapSemantics, SemanticTarget
+from stamics_warp.tracking import SemanticTrackingTarget, constant_velocity, refine_with_semantics, track_frame
 
 CHECKPOINT_NAME = "checkpoint.pt"
-CHECKPOINT_FORMAT = 1
+#: 2: semantics (the front end's state, the frames' targets, the instance codes); loads with
+#: torch.load(weights_only=True): tensors, numbers, strings, lists and dicts only.
+CHECKPOINT_FORMAT = 2
 
 
 class SLAMDiverged(RuntimeError):
@@ -83,12 +87,24 @@ def warm_up(cfg: SLAMConfig, device: torch.device) -> float:
     depth = torch.ones(size, size, device=device)  # [H, W]
     w2c = torch.eye(4, device=device)
     settings = cfg.render.settings()
-    gmap = initial_map(rgb, depth, w2c, K, cfg.init)
+    sc = cfg.semantics
+    channels = sc.channels if sc.enabled else 0
+    gmap = initial_map(rgb, depth, w2c, K, cfg.init, channels)
     track_frame(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=1, coarse_iters=min(cfg.tracking.coarse_iters, 1)),
                 settings)
     densify(gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
-    map_frames(gmap, [Keyframe(0, w2c, rgb, depth)], K, replace(cfg.mapping, iters=1), settings,
-               torch.Generator().manual_seed(0))
+    semantics = None
+    target = None
+    if channels:
+        codes = InstanceCodes(channels)
+        codes.add([1])
+        semantics = SemanticLoss(codes, sc.map_weight, sc.consistency_weight, sc.silhouette_threshold, 1)
+        target = SemanticTarget(torch.ones(size, size, dtype=torch.int64, device=device), updated=True)
+        if sc.tracking_weight > 0:
+            refine_with_semantics(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=1), settings,
+                                  SemanticTrackingTarget(codes.encode(target.ids), target.ids > 0, sc.tracking_weight))
+    map_frames(gmap, [Keyframe(0, w2c, rgb, depth, target)], K, replace(cfg.mapping, iters=2), settings,
+               torch.Generator().manual_seed(0), semantics=semantics)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     return time.perf_counter() - t0
@@ -106,6 +122,11 @@ class SLAMState:
     rng_state: torch.Tensor
     stats: list[dict] = field(default_factory=list)
     exposures: list[torch.Tensor] = field(default_factory=list)  # [2] (log_gain, bias) per processed frame
+    semantics: dict | None = None  # MapSemantics.state_dict() (None: a run without semantics)
+
+    def instance_codes(self) -> InstanceCodes | None:
+        """The run's instance codes (decoding the map's channels), or None without semantics."""
+        return InstanceCodes.from_state_dict(self.semantics["codes"]) if self.semantics is not None else None
 
 
 def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDataset) -> None:
@@ -114,7 +135,7 @@ def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDatas
         "map": state.gmap.state_dict(),
         "w2c": [w.detach().cpu() for w in state.w2c],
         "exposures": [e.detach().cpu() for e in state.exposures],
-        "poses_c2w": invert_poses(state.w2c),
+        "poses_c2w": torch.from_numpy(invert_poses(state.w2c)),
         "intrinsics": ds.intrinsics.as_dict(),
         "keyframe_ids": list(state.keyframe_ids),
         "frame_index": state.next_frame,
@@ -122,6 +143,7 @@ def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDatas
         "rng_state": state.rng_state,
         "stats": state.stats,
         "config": config_to_dict(cfg),
+        "semantics": state.semantics,
     }
     tmp = path.with_suffix(".tmp")
     torch.save(payload, str(tmp))
@@ -132,11 +154,16 @@ def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint to resume from: {path}")
     try:
-        payload = torch.load(str(path), map_location="cpu", weights_only=False)
+        # data, never code: a checkpoint holds tensors, numbers, strings, lists and dicts only
+        payload = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ValueError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc}); a checkpoint written "
+                         f"before format {CHECKPOINT_FORMAT} or by another program is not read") from None
+    if not isinstance(payload, dict) or "format" not in payload:
         raise ValueError(f"{path}: not a stamics-warp SLAM checkpoint (format {CHECKPOINT_FORMAT})")
+    if payload["format"] != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {payload['format']}, this version reads format {CHECKPOINT_FORMAT} "
+                         "(written by an older stamics-warp: rerun the sequence without --resume)")
     state = SLAMState(
         gmap=GaussianMap.from_state_dict(payload["map"], device=device, source=str(path)),
         w2c=[w.to(device) for w in payload["w2c"]],
@@ -147,6 +174,7 @@ def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
         stats=list(payload.get("stats", [])),
         # checkpoints written before exposure was estimated: every frame as the map
         exposures=[e.to(device) for e in payload.get("exposures", [])] or [identity_exposure(device) for _ in payload["w2c"]],
+        semantics=payload.get("semantics"),
     )
     return state, payload.get("config", {})
 
@@ -199,7 +227,7 @@ def run_slam(
     ds = open_sequence(cfg, data_root, progress)
     K = ds.intrinsics
     n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)
-    settings = cfg.render.settings()
+    settings = replace(cfg.render.settings(), feature_geometry_grad=cfg.semantics.geometry_grad)
     gen = torch.Generator().manual_seed(cfg.seed)
     ckpt_path = out / CHECKPOINT_NAME
 
@@ -208,15 +236,54 @@ def run_slam(
         if saved_cfg and saved_cfg != config_to_dict(cfg):
             tqdm.write(f"warning: resuming {ckpt_path} with a config that differs from the one it was written with")
         gen.set_state(state.rng_state)
+        if cfg.semantics.enabled and state.semantics is None:
+            raise ValueError(f"{ckpt_path}: written without semantics, but semantics.enabled is true: resume with "
+                             "--set semantics.enabled=false or rerun")
     else:
         state = None
     (out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    semantics = None
+    if cfg.semantics.enabled:
+        # on a GPU the frames are segmented beside tracking (a worker thread): the host waits there
+        semantics = MapSemantics(cfg.semantics, device, out, labels=getattr(ds, "labels", None),
+                                 background=device.type == "cuda")
+        if state is not None:
+            semantics.load_state_dict(state.semantics, source=str(ckpt_path))
+
+    def semantic_loss() -> SemanticLoss | None:
+        if semantics is None:
+            return None
+        sc = cfg.semantics
+        return SemanticLoss(semantics.codes, sc.map_weight, sc.consistency_weight if sc.consistency else 0.0,
+                            sc.silhouette_threshold, sc.mapping_every)
+
+    def held_frame(i: int) -> Keyframe:
+        """A processed frame rebuilt from the dataset (resuming)."""
+        rgb, depth = frame_tensors(ds[i], device)
+        target = semantics.target(i) if semantics is not None else None
+        return Keyframe(i, state.w2c[i], map_colours(rgb, state.exposures[i], cfg), depth, target)
 
     keyframes: list[Keyframe] = []
+    window: dict[int, Keyframe] = {}  # frames of the open semantic window: the consistency iterations map them
     if state is not None:
-        for i in state.keyframe_ids:
-            rgb, depth = frame_tensors(ds[i], device)
-            keyframes.append(Keyframe(i, state.w2c[i], map_colours(rgb, state.exposures[i], cfg), depth))
+        keyframes = [held_frame(i) for i in state.keyframe_ids]
+        by_index = {kf.index: kf for kf in keyframes}
+        if semantics is not None:
+            window = {i: by_index.get(i) or held_frame(i) for i in semantics.open_window}
+
+    def consistency_pass() -> None:
+        """Map the frames of every window the graph closed whose labels it changed, with L_sc."""
+        closed_ids, changed_ids = semantics.pop_closed()
+        closed = [window.pop(j) for j in closed_ids if j in window]
+        changed = [kf for kf in closed if kf.index in set(changed_ids)]
+        if changed and cfg.semantics.consistency and cfg.semantics.consistency_iters > 0:
+            map_frames(state.gmap, changed, K, cfg.mapping, settings, gen,
+                       iters=cfg.semantics.consistency_iters * len(changed), semantics=semantic_loss(), in_order=True,
+                       features_only=not cfg.semantics.geometry_grad)
+        keyframe_set = set(state.keyframe_ids)
+        for kf in closed:
+            if kf.index not in keyframe_set:
+                semantics.release(kf.index)
 
     startup_s = warm_up(cfg, device)
     bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
@@ -229,18 +296,16 @@ def run_slam(
         frame = ds[i]
         rgb, depth = frame_tensors(frame, device)
         t0 = time.perf_counter()
+        if semantics is not None:
+            semantics.prefetch(frame)
         if not bool((depth > 0).any()):
             raise ValueError(f"frame {i} ({ds.name}): no valid depth pixel; cannot track or map it")
+        observed = None  # the map rendered at the tracked pose (semantic prior, densification)
         if i == 0:
             # World frame = the first camera (as SplaTAM): with a far-away origin the quaternion
             # and translation of world-to-camera couple (a small rotation moves the camera
             # centre by |t| x angle) and tracking drifts (measured: 1.6 cm on a 0.2 cm step).
             w2c = torch.eye(4, device=device)
-            gmap = initial_map(rgb, depth, w2c, K, cfg.init)
-            check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
-            scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
-            state = SLAMState(gmap=gmap, w2c=[w2c], keyframe_ids=[], next_frame=0, scene_radius=scene_radius,
-                              rng_state=gen.get_state(), exposures=[identity_exposure(device)])
             track_stats = {"iters": 0, "loss": 0.0}
         else:
             prev = state.w2c[i - 1]
@@ -253,41 +318,84 @@ def run_slam(
                 res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings, init_exposure=exposure)
                 w2c, exposure = res.w2c, res.exposure
                 track_stats = {"iters": res.iterations, "loss": res.loss}
-            if not bool(torch.isfinite(w2c).all()):
-                raise SLAMDiverged(f"frame {i}: tracking produced a non-finite pose; last good checkpoint: {ckpt_path}")
-            step = float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(prev)[:3, 3]).norm())
-            if step > cfg.tracking.max_step_m:
-                raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
+            check_step(w2c, prev, i, cfg, ckpt_path)
+            rgb = map_colours(rgb, exposure, cfg)  # densification and mapping see the map's exposure
+            with torch.no_grad():
+                observed = render_map(state.gmap, w2c, K, settings)
+        t_track = time.perf_counter() - t0
+
+        # the front end labels the frame with its tracked pose; the map's ids are its prior
+        target = None
+        t_sem = time.perf_counter()
+        if semantics is not None:
+            map_ids = None
+            if observed is not None:
+                map_ids = semantics.rendered_ids(observed.features, observed.silhouette, observed.depth, depth)
+            target = semantics.observe(frame, np.linalg.inv(w2c.detach().cpu().double().numpy()), map_ids)
+            merges = semantics.pop_merges()
+            if merges and state is not None:
+                state.gmap.features = semantics.recode_merged(state.gmap.features, merges)
+            if target is not None and state is not None:
+                state.gmap.features, _ = semantics.label_unlabelled(state.gmap.features, state.gmap.means, w2c, K,
+                                                                    target, depth)
+            if i > 0 and target is not None and cfg.semantics.tracking_weight > 0 and gt_origin is None:
+                codes = semantics.codes.encode(target.ids)
+                refined = refine_with_semantics(state.gmap, rgb, depth, K, w2c, cfg.tracking, settings,
+                                                SemanticTrackingTarget(codes, target.ids > 0, cfg.semantics.tracking_weight),
+                                                exposure if cfg.tracking.exposure else None)
+                if np.isfinite(refined.loss):
+                    check_step(refined.w2c, state.w2c[i - 1], i, cfg, ckpt_path)
+                    w2c = refined.w2c
+                    track_stats["iters"] += refined.iterations
+                    with torch.no_grad():
+                        observed = render_map(state.gmap, w2c, K, settings)
+        t_sem = time.perf_counter() - t_sem
+        features_image = semantics.initial_features(target, depth.shape) if semantics is not None else None
+
+        if i == 0:
+            gmap = initial_map(rgb, depth, w2c, K, cfg.init, features_image.shape[-1] if features_image is not None else 0,
+                               features_image)
+            check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
+            scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
+            state = SLAMState(gmap=gmap, w2c=[w2c], keyframe_ids=[], next_frame=0, scene_radius=scene_radius,
+                              rng_state=gen.get_state(), exposures=[identity_exposure(device)])
+        else:
             state.w2c.append(w2c)
             state.exposures.append(exposure)
-            rgb = map_colours(rgb, exposure, cfg)  # densification and mapping see the map's exposure
-        t_track = time.perf_counter() - t0
 
         # densify, then map over the current frame and its best-overlapping keyframes
         added = 0
         if i > 0:
-            state.gmap, added = densify(state.gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
-        current = Keyframe(i, w2c, rgb, depth)
+            state.gmap, added = densify(state.gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings, features_image,
+                                        render_out=observed)
+        current = Keyframe(i, w2c, rgb, depth, target)
+        if target is not None:
+            window[i] = current
         map_stats = {"loss": float("nan")}
         t_map = time.perf_counter()
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
             mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen,
-                              iters=cfg.mapping.first_frame_iters if i == 0 else None)
+                              iters=cfg.mapping.first_frame_iters if i == 0 else None, semantics=semantic_loss())
             map_stats = {"loss": mres.loss}
-            state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
-            if not map_is_finite(state.gmap):
-                raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")
         if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
             keyframes.append(current)
             state.keyframe_ids.append(i)
+        if semantics is not None:
+            if i == n_frames - 1:
+                semantics.flush()  # the last, partial window
+            consistency_pass()
+        if i % cfg.mapping.every == 0:
+            state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
+            if not map_is_finite(state.gmap):
+                raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")
         t_end = time.perf_counter()
         dt = t_end - t0
-        # mapping_s covers keyframe selection, map_frames and pruning (map_frames ends with a host
-        # read of its loss, so the time includes the GPU's work)
+        # mapping_s covers keyframe selection, map_frames (and the consistency iterations) and
+        # pruning (map_frames ends with a host read of its loss, so the time includes the GPU's work)
         state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
-                            "tracking_s": t_track, "mapping_s": t_end - t_map, "frame_s": dt,
+                            "tracking_s": t_track, "semantics_s": t_sem, "mapping_s": t_end - t_map, "frame_s": dt,
                             "gaussians": len(state.gmap), "added": added,
                             "mapping_loss": map_stats["loss"]})
         if i == 0:
@@ -299,6 +407,9 @@ def run_slam(
                         gaussians=f"{len(state.gmap):,}", fps=f"{(i + 1 - start_frame) / (time.perf_counter() - t_start):.2f}")
         done = state.next_frame
         if done % cfg.output.checkpoint_every == 0 or done == n_frames or (stop_after is not None and done >= stop_after):
+            if semantics is not None:
+                decode_map(state.gmap, semantics)
+                state.semantics = semantics.state_dict()
             save_checkpoint(ckpt_path, state, cfg, ds)
         if stop_after is not None and done >= stop_after and done < n_frames:
             bar.close()
@@ -309,3 +420,17 @@ def run_slam(
 
     metrics = write_outputs(out, cfg, ds, state, device, progress)
     return SLAMResult(out, state.gmap, invert_poses(state.w2c), metrics)
+
+
+def check_step(w2c: torch.Tensor, prev: torch.Tensor, i: int, cfg: SLAMConfig, ckpt_path: Path) -> None:
+    """SLAMDiverged when a tracked pose is not finite or jumps further than tracking.max_step_m."""
+    if not bool(torch.isfinite(w2c).all()):
+        raise SLAMDiverged(f"frame {i}: tracking produced a non-finite pose; last good checkpoint: {ckpt_path}")
+    step = float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(prev)[:3, 3]).norm())
+    if step > cfg.tracking.max_step_m:
+        raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
+
+
+def decode_map(gmap: GaussianMap, semantics: MapSemantics) -> None:
+    """Give every Gaussian the instance and class ids its channels decode to, and the class names."""
+    gmap.instance_ids, gmap.class_ids, gmap.class_names, gmap.instance_names = semantics.decode_gaussians(gmap.features)

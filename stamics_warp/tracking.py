@@ -188,8 +188,7 @@ def track_frame(
         TrackingResult with the best pose (``iterations`` counts both stages; ``initial_loss`` is
         the first stage's).
     """
-    frozen = GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors", "features")},
-                         instance_ids=gmap.instance_ids, class_ids=gmap.class_ids, class_names=gmap.class_names)
+    frozen = frozen_geometry(gmap)
     exposure = init_exposure  # _optimise_pose starts from the map's own when None
     coarse = None
     if cfg.coarse_iters > 0:
@@ -208,8 +207,42 @@ def track_frame(
                           iterations=coarse.iterations + fine.iterations, exposure=fine.exposure)
 
 
+def frozen_geometry(gmap: GaussianMap, with_features: bool = False) -> GaussianMap:
+    """The map as tracking sees it: detached, and without its semantic channels unless asked
+    (rendering them would cost time for nothing)."""
+    features = gmap.features.detach() if with_features else gmap.features.detach()[:, :0]
+    return GaussianMap(**{k: getattr(gmap, k).detach() for k in ("means", "log_radii", "opacity_logits", "colors")},
+                       features=features, instance_ids=gmap.instance_ids, class_ids=gmap.class_ids,
+                       class_names=gmap.class_names)
+
+
+@dataclass
+class SemanticTrackingTarget:
+    """The semantic term of tracking: weight x sum over tracked pixels with a target of
+    mean_c |S_pc / s_p - T_pc| (S the rendered channels, s the silhouette).
+
+    Attributes:
+        codes: [H, W, C] target codes; has_target: [H, W] bool; weight: the term's weight.
+    """
+
+    codes: torch.Tensor
+    has_target: torch.Tensor
+    weight: float
+
+
+def refine_with_semantics(gmap: GaussianMap, rgb, depth, intrinsics: Intrinsics, w2c: torch.Tensor, cfg: TrackingConfig,
+                          settings: RenderSettings, target: SemanticTrackingTarget,
+                          exposure: torch.Tensor | None = None) -> TrackingResult:
+    """A second tracking stage from ``w2c`` with the semantic term added (full resolution, no
+    coarse stage): the frame's labels need a pose first (the front end's features use it)."""
+    frozen = frozen_geometry(gmap, with_features=True)
+    return run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, w2c, cfg, settings, budget,
+                                                         exposure, target))
+
+
 def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget,
-                   init_exposure: torch.Tensor | None = None) -> TrackingResult:
+                   init_exposure: torch.Tensor | None = None,
+                   semantic: SemanticTrackingTarget | None = None) -> TrackingResult:
     # The losses and poses stay on the device and are read every ``check_every`` iterations:
     # a read per iteration waited for the GPU each time. Iterations past the stopping point
     # are discarded, so the result is that of checking every iteration. Each iteration after
@@ -248,6 +281,10 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
                 with torch.no_grad():
                     e[0] = gain_from_ratio(out, rgb, mask.float(), e[1])
         loss = tracking_loss(out, rgb, depth, cfg, weights, e if cfg.exposure else None)
+        if semantic is not None:
+            sil = out.silhouette.clamp_min(1e-3).unsqueeze(-1)
+            per_pixel = (out.features / sil - semantic.codes).abs().mean(-1)
+            loss = loss + semantic.weight * (per_pixel * (weights.sum(-1) > 0) * semantic.has_target).sum()
         losses.index_copy_(0, done, loss.detach().reshape(1))
         poses.index_copy_(0, done, w2c.detach().unsqueeze(0))
         exposures.index_copy_(0, done, e.detach().unsqueeze(0))

@@ -58,9 +58,37 @@ def test_load_folder_checkpoint_and_plain_map(tmp_path):
     gmap.save(tmp_path / "map.pt")
     loaded, poses, intr = load_checkpoint_for_export(tmp_path / "map.pt")
     assert len(loaded) == len(gmap) and poses is None and intr is None
-    # numpy poses are accepted too
+    # a pickled numpy array is not data torch.load(weights_only=True) reads: refused by name
     write_checkpoint(tmp_path / "np", gmap, poses=np.tile(np.eye(4), (2, 1, 1)))
-    assert load_checkpoint_for_export(tmp_path / "np").poses_c2w.shape == (2, 4, 4)
+    with pytest.raises(ValueError, match="np/checkpoint.pt: cannot read checkpoint"):
+        load_checkpoint_for_export(tmp_path / "np")
+
+
+class _Payload:
+    """A pickle that runs code when unpickled (it would create a file)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_checkpoint_that_runs_code_is_refused(tmp_path):
+    """Every loader of user files reads data only: a pickle with code is refused, and its code never runs."""
+    from stamics_warp.slam import load_checkpoint
+
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "run" / "checkpoint.pt"
+    evil.parent.mkdir()
+    torch.save({"format": 2, "map": _Payload(marker)}, evil)
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        load_checkpoint_for_export(evil)
+    with pytest.raises(ValueError, match="cannot read"):
+        GaussianMap.load(evil)
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        load_checkpoint(evil, torch.device("cpu"))
+    assert not marker.exists()
 
 
 def test_load_errors(tmp_path):

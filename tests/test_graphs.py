@@ -145,6 +145,47 @@ def test_mapping_with_graphs_matches_mapping_without(monkeypatch):
         assert (g_out.color - kf.rgb).abs().mean() < 0.5 * before_err  # it did optimise
 
 
+@CUDA
+def test_mapping_with_semantics_alternates_two_graphs_and_matches_eager(monkeypatch):
+    """With the semantic term every other iteration, mapping replays two graphs (one rendering
+    the semantic channels, one not) over shared render buffers, and agrees with eager mapping."""
+    from stamics_warp.semantics.codes import InstanceCodes
+    from stamics_warp.semantics.map_semantics import SemanticTarget
+
+    made = _recording_step_graphs(monkeypatch, mapping)
+    codes = InstanceCodes(16)
+    codes.add([1, 2])
+    truth = wall_map(1).to("cuda")
+    poses = [torch.eye(4, device="cuda"), small_motion(0.05, 0.03).to("cuda")]
+    frames = []
+    for i, w2c in enumerate(poses):
+        out = render_map(truth, w2c, K)
+        ids = torch.ones(K.height, K.width, dtype=torch.int64, device="cuda")
+        ids[:, K.width // 2:] = 2
+        frames.append(Keyframe(i, w2c, out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach(),
+                               SemanticTarget(ids, updated=i == 0)))
+    cfg = MappingConfig(iters=30)
+    loss = mapping.SemanticLoss(codes, every=2)
+    results = {}
+    for use_graphs in (True, False):
+        gmap = wall_map(2).to("cuda")
+        gmap.features = torch.zeros(len(gmap), 16, device="cuda")
+        settings = RenderSettings(check_inputs=False, cuda_graphs=use_graphs)
+        mapping.map_frames(gmap, frames, K, cfg, settings, torch.Generator().manual_seed(0), semantics=loss)
+        plain, semantic = made[-2], made[-1]
+        if use_graphs:
+            assert plain.replays == 14 and semantic.replays == 14  # 15 calls each, the first eager
+        results[use_graphs] = gmap
+    for kf in frames:
+        g_out, e_out = render_map(results[True], kf.w2c, K), render_map(results[False], kf.w2c, K)
+        assert (g_out.color - e_out.color).abs().mean() < 2e-3
+        g_ids = codes.decode(g_out.features / g_out.silhouette.clamp_min(1e-3)[..., None])
+        e_ids = codes.decode(e_out.features / e_out.silhouette.clamp_min(1e-3)[..., None])
+        covered = g_out.silhouette > 0.9
+        assert float((g_ids[covered] == e_ids[covered]).float().mean()) > 0.99
+        assert float((g_ids[covered] == kf.target.ids[covered]).float().mean()) > 0.9  # it learned the codes
+
+
 def test_cuda_graphs_is_a_render_config_key():
     assert load_config("default").render.settings().cuda_graphs is True
     assert load_config("default", ["render.cuda_graphs=false"]).render.settings().cuda_graphs is False

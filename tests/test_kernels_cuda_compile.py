@@ -41,10 +41,10 @@ def test_kernel_module_compiles_for_cuda(module, nvrtc, tmp_path):
 
 
 @pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
-@pytest.mark.parametrize("num_channels", [3, 4])
+@pytest.mark.parametrize("num_channels", [3, 4, 19])
 def test_rasterizer_compiles_for_cuda(num_channels, staged, nvrtc, tmp_path):
     """Forward and backward (with the warp-lane sums and, staged, the shared-memory batches)
-    for colour and colour + one feature."""
+    for colour, colour + one feature, and colour + the 16 semantic channels of the SLAM map."""
     _, forward, backward = rasterize.make_rasterize_kernels(num_channels, 16, staged)
     for kernel in (forward, backward):
         assert len(_compile_to_ptx(kernel.module, tmp_path / kernel.key)) == 1

@@ -526,3 +526,36 @@ def test_every_binned_tile_has_a_pixel_the_gaussian_reaches(tile):
     alpha = opacity * np.exp(-0.5 * best)
     assert alpha.min() >= settings.min_alpha * (1 - 1e-3)
     assert_forward_matches(scene, torch.eye(4), settings)
+
+
+# ------------------------------------------------------------------------------------ feature channels
+@pytest.mark.parametrize("device", DEVICES)
+def test_feature_loss_kept_off_the_geometry(device):
+    """With feature_geometry_grad=False a loss on the feature channels reaches the channels only:
+    the geometry's gradients are those of the same loss without its feature term, the channels'
+    those of the full loss."""
+    scene = {k: v.to(device) for k, v in random_scene(5, c=16).items()}
+    w2c = torch.eye(4, device=device)
+    weights = torch.randn(K.height, K.width, 16, generator=torch.Generator().manual_seed(1)).to(device)
+
+    def grads(settings: RenderSettings, with_features: bool) -> dict[str, torch.Tensor]:
+        ps = {k: v.detach().clone().requires_grad_(True) for k, v in scene.items()}
+        out = render(**ps, w2c=w2c, intrinsics=K, settings=settings)
+        loss = out.color.sum() + out.depth.sum() + 0.5 * out.silhouette.sum()
+        if with_features:
+            loss = loss + (weights * out.features).sum()
+        loss.backward()
+        return {k: v.grad for k, v in ps.items()}
+
+    full, no_features = grads(RenderSettings(), True), grads(RenderSettings(), False)
+    kept_off = grads(RenderSettings(feature_geometry_grad=False), True)
+    for name in ("means", "log_radii", "opacity_logits"):
+        torch.testing.assert_close(kept_off[name], no_features[name], rtol=1e-4, atol=1e-6)
+        assert not torch.allclose(full[name], no_features[name], rtol=1e-3, atol=1e-5), name  # the term does move them
+    torch.testing.assert_close(kept_off["features"], full["features"], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(kept_off["colors"], full["colors"], rtol=1e-4, atol=1e-6)
+
+
+def test_sixteen_feature_channels_match_the_reference():
+    """The SLAM's channel width (16, a 19-float value vector) renders like the float64 reference."""
+    assert_forward_matches(random_scene(7, c=16), torch.eye(4))

@@ -207,3 +207,43 @@ def test_memory_bank_fifo_and_novelty():
     assert ids.tolist() == [1, 2] and sim[0, 0] > 0.999 and sim[1, 1] > 0.999
     mem.rename(2, 1)
     assert mem.ids == [1] and mem.owners.numel() == 3
+
+
+def test_map_prior_keeps_an_id_where_the_feature_missed():
+    """A mask whose feature missed the memory (cos < tau) but which lies mostly on what the map
+    shows as instance k takes k; without the prior it opens a new id; a strong feature match to
+    another instance still beats the prior."""
+    q, _ = torch.linalg.qr(torch.randn(64, 3, generator=torch.Generator().manual_seed(8)))
+    a, b, w = q.T
+    cfg = SemanticsConfig(window_size=1, anchor_frames=0, map_overlap=0.5)
+
+    def fresh() -> tuple[InstanceTracker, int, int]:
+        tracker = InstanceTracker(cfg)
+        ids = tracker.label_frame(torch.stack([a, b]), 0)  # a window of one frame: committed at once
+        return tracker, *ids.tolist()
+
+    moved = _unit(a + 0.85 * w)  # cos 0.76 < tau to its memory
+    tracker, id_a, id_b = fresh()
+    assert tracker.label_frame(moved[None], 1).item() not in (id_a, id_b)  # no prior: a new id
+    tracker, id_a, id_b = fresh()
+    weak = (torch.tensor([id_a]), torch.tensor([[0.3]]))  # under map_overlap: no say
+    assert tracker.label_frame(moved[None], 1, prior=weak).item() not in (id_a, id_b)
+    tracker, id_a, id_b = fresh()
+    prior = (torch.tensor([id_a]), torch.tensor([[0.9]]))
+    assert tracker.label_frame(moved[None], 1, prior=prior).item() == id_a
+    # b's own view, on pixels the map shows as a: the feature match (cos 1 > lifted 0.84) wins
+    assert tracker.label_frame(b[None], 2, prior=prior).item() == id_b
+
+
+def test_without_consistency_the_per_frame_labels_stand():
+    """semantics.consistency=false (the ablation): closing a window changes no label, and the
+    memory learns the per-frame labels."""
+    q, _ = torch.linalg.qr(torch.randn(64, 3, generator=torch.Generator().manual_seed(7)))
+    a, b, w = q.T
+    offsets = [0.0, 0.0, 0.0, 0.85, 0.4, 0.45, 0.4, 0.35]  # as in the test above: frame 3 splits off
+    frames = [torch.stack([_unit(a + d * w), b]) for d in offsets]
+    tracker = InstanceTracker(SemanticsConfig(window_size=8, anchor_frames=0, consistency=False))
+    per_frame = [tracker.label_frame(f, i)[0].item() for i, f in enumerate(frames)]
+    updated = [u.labels[0].item() for u in tracker.flush()]
+    assert updated == per_frame and len(set(updated)) > 1
+    assert set(per_frame) <= set(tracker.memory.ids)

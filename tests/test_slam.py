@@ -135,11 +135,8 @@ def test_reconstruct_cli_reports_bad_config(capsys):
 
 
 def test_evaluate_script_reproduces_metrics(full_run):
-    import importlib.util
+    import scripts_evaluate as mod
 
-    spec = importlib.util.spec_from_file_location("evaluate", Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     before = json.loads((full_run.out_dir / "metrics.json").read_text())
     assert mod.main([str(full_run.out_dir), "--device", "cpu", "--no-progress"]) == 0
     after = json.loads((full_run.out_dir / "metrics.json").read_text())

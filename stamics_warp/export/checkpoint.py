@@ -82,9 +82,7 @@ def load_checkpoint_for_export(path: str | Path) -> ExportInputs:
     elif not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        # Our own outputs, which may hold numpy arrays: the full unpickler is needed, so only
-        # load checkpoints you trust (as with GaussianMap.load).
-        state = torch.load(str(path), map_location="cpu", weights_only=False)
+        state = torch.load(str(path), map_location="cpu", weights_only=True)  # data, never code
     except Exception as exc:  # torch raises several types for corrupt or foreign files
         raise ValueError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict):

@@ -323,7 +323,8 @@ def export_usd(
         trajectory_c2w: [T, 4, 4] camera-to-world poses (OpenCV camera axes), one USD time code
             per row (time code t = row t). Needs ``intrinsics``.
         intrinsics: camera intrinsics; without a trajectory no camera is written.
-        instance_names: instance id -> name for the instance labels (default ``instance_<id>``).
+        instance_names: instance id -> name for the instance labels (default: the map's own
+            ``gmap.instance_names``, then ``instance_<id>``).
         ascii: text (usda) or binary (usdc) encoding; None: ``.usda`` is text, others binary.
         meters_per_unit: stage unit; every length is written as metres / meters_per_unit.
         up_axis: stage up axis metadata (the data is not rotated; see ``options.root_transform``).
@@ -366,7 +367,7 @@ def export_usd(
     if poses is not None:
         poses = poses.copy()
         poses[:, :3, 3] *= unit
-    instance_names = dict(instance_names or {})
+    instance_names = dict(gmap.instance_names if instance_names is None else instance_names)
 
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
@@ -571,6 +572,7 @@ def read_usd_scene(path: str | Path) -> UsdScene:
         features=torch.from_numpy(np.ascontiguousarray(d["feat"], np.float32)),
         instance_ids=torch.from_numpy(d["inst"]), class_ids=torch.from_numpy(d["cls"]),
         class_names=table("stamics:classIds", "stamics:classNames"),
+        instance_names=table("stamics:instanceIds", "stamics:instanceNames"),
     )
     poses, K = _read_camera(stage, path)
     if poses is not None:

@@ -97,9 +97,46 @@ class HandcraftedEncoderConfig:
 
 @dataclass
 class SemanticsConfig:
-    """Everything the semantic front end needs.
+    """The semantic front end, and the semantics the SLAM map carries (docs/semantics.md).
 
-    Attributes:
+    Map attributes (used by the SLAM loop, stamics_warp.semantics.map_semantics):
+        enabled: run the front end inside the SLAM loop and give the map semantic channels
+            (false: the geometry-only baseline).
+        channels: semantic channels C per Gaussian, composited with colour and depth; each
+            instance's target is a unit code of this width (stamics_warp.semantics.codes).
+        map_weight: weight of the semantic L1 in mapping (the paper's 1.5 L1(S)), a mean over
+            pixels with a target and silhouette above ``silhouette_threshold``.
+        consistency_weight: weight of L_sc (the paper's 2), the L1 to S_updated, added on
+            frames whose target is S_updated.
+        consistency_iters: mapping iterations per frame of a window the graph has just closed
+            whose labels it changed, run then over those frames with L_sc (0: none; the frames'
+            targets are still replaced).
+        mapping_every: the semantic term enters every this-many-th mapping iteration (the
+            others render colour and depth only, which is cheaper); the consistency iterations
+            always carry it.
+        silhouette_threshold: pixels the map covers less than this carry no semantic loss.
+        tracking_weight: weight of a semantic L1 in tracking (0: off). When on, a second
+            tracking stage refines the pose against the frame's per-frame labels once the
+            front end has labelled it with the first stage's pose.
+        map_association: the map's rendered instance ids are a prior of the association
+            (InstanceTracker ``prior``): a mask lying mostly on what the map shows as instance k
+            may take k.
+        map_overlap: the share of a mask's pixels that must render as k for that prior; only
+            pixels where the map's depth agrees with the observed one (within 5%) vote.
+        geometry_grad: let the semantic terms move the Gaussians' geometry (centres, radii,
+            opacities) as well as their channels (RenderSettings.feature_geometry_grad), as the
+            paper's joint optimisation does. Off by default: on the generated scene it cost ATE
+            and bought no mIoU (docs/semantics.md); off, the geometry is exactly that of a run
+            without semantics.
+        decode_min_dot: decoding threshold, the least projection on its code a pixel or
+            Gaussian needs to take that instance (InstanceCodes.min_dot).
+        consistency: let the consistency graph update the labels of every closed window
+            (S_updated); false keeps the per-frame labels (the ablation without consistency).
+        frontend_width: inside the SLAM loop the front end sees each frame downsampled by an
+            integer factor to about this width (the RGB-D segmenter works at about 320 px across
+            anyway); its labels are scaled back up to the frame's size.
+
+    Front-end attributes:
         segmenter: which segmenter makes the masks.
         encoder: which encoder makes the per-mask features.
         tau: cosine similarity at or above which two masks of different frames are joined.
@@ -128,6 +165,20 @@ class SemanticsConfig:
         crop_padding: fraction of the box added on each side when cropping a mask for CLIP.
     """
 
+    enabled: bool = True
+    channels: int = 16
+    map_weight: float = 1.5
+    consistency_weight: float = 2.0
+    consistency_iters: int = 10
+    mapping_every: int = 1
+    silhouette_threshold: float = 0.99
+    tracking_weight: float = 0.0
+    map_association: bool = True
+    map_overlap: float = 0.5
+    geometry_grad: bool = False
+    decode_min_dot: float = 0.5
+    consistency: bool = True
+    frontend_width: int = 320
     segmenter: SegmenterKind = SegmenterKind.RGBD
     encoder: EncoderKind = EncoderKind.HANDCRAFTED
     tau: float = 0.8
@@ -174,6 +225,22 @@ class SemanticsConfig:
             raise ValueError(f"semantics.anchor_frames must be in [0, window_size], got {self.anchor_frames}")
         if self.memory_size < 1:
             raise ValueError(f"semantics.memory_size must be >= 1, got {self.memory_size}")
+        if self.channels < 1:
+            raise ValueError(f"semantics.channels must be >= 1, got {self.channels}")
+        for name in ("map_weight", "consistency_weight", "tracking_weight"):
+            if not getattr(self, name) >= 0:  # NaN fails too
+                raise ValueError(f"semantics.{name} must be >= 0, got {getattr(self, name)}")
+        if self.consistency_iters < 0:
+            raise ValueError(f"semantics.consistency_iters must be >= 0, got {self.consistency_iters}")
+        if self.frontend_width < 8:
+            raise ValueError(f"semantics.frontend_width must be >= 8, got {self.frontend_width}")
+        if self.mapping_every < 1:
+            raise ValueError(f"semantics.mapping_every must be >= 1, got {self.mapping_every}")
+        for name in ("silhouette_threshold", "map_overlap"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"semantics.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.decode_min_dot <= 1.0:
+            raise ValueError(f"semantics.decode_min_dot must be in (0, 1], got {self.decode_min_dot}")
 
     @property
     def match_tau(self) -> float:

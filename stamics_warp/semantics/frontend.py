@@ -23,7 +23,9 @@ from stamics_warp.semantics.config import SemanticsConfig
 from stamics_warp.semantics.features import Encoder, build_encoder
 from stamics_warp.semantics.masks import (
     FrameSemantics,
-    paint_instance_map,
+    mask_index_map,
+    mask_overlaps,
+    paint_from_index,
     validate_masks,
 )
 from stamics_warp.semantics.segmenters import Segmenter, build_segmenter
@@ -46,29 +48,46 @@ class SemanticFrontEnd:
         self.encoder = encoder if encoder is not None else build_encoder(self.cfg)
         self.tracker = InstanceTracker(self.cfg)
         self._pending: dict[int, FrameSemantics] = {}
+        self._index: dict[int, np.ndarray] = {}  # [H, W] winning mask per pixel of each pending frame
         self._ready: list[FrameSemantics] = []
         self.timings: dict[str, float] = {"segment": 0.0, "encode": 0.0, "track": 0.0}
         self.frames_seen = 0
 
-    def process(self, frame: Frame, c2w: np.ndarray | None = None) -> FrameSemantics:
+    def segment(self, frame: Frame) -> torch.Tensor:
+        """The frame's masks alone ([M, H, W] bool, checked; tiny ones dropped with a warning).
+
+        Needs no pose and touches no state: the SLAM loop runs it beside tracking and hands the
+        masks to :meth:`process`.
+        """
+        _check_frame(frame)
+        h, w = frame.depth.shape
+        return validate_masks(self.segmenter.segment(frame), h, w, frame.index, self.cfg.min_mask_area)
+
+    def process(self, frame: Frame, c2w: np.ndarray | None = None, map_ids: np.ndarray | None = None,
+                masks: torch.Tensor | None = None) -> FrameSemantics:
         """Masks, features and per-frame labels of one frame.
 
         Args:
             frame: an RGB-D frame.
             c2w: [4, 4] camera pose for pose-aware features (the SLAM's estimate); default
                 frame.c2w.
+            map_ids: [H, W] int instance ids the 3D map shows in this frame (0 = none), a
+                prior of the association (InstanceTracker.label_frame's ``prior``).
+            masks: the frame's masks from :meth:`segment`, when already made.
         Returns:
             FrameSemantics with ``updated`` False (per-frame labels). The window's S_updated
             comes later through :meth:`pop_updated` / :meth:`flush`.
         """
         with torch_threads(self.cfg.num_threads):
-            return self._process(frame, c2w)
+            return self._process(frame, c2w, map_ids, masks)
 
-    def _process(self, frame: Frame, c2w: np.ndarray | None = None) -> FrameSemantics:
-        _check_frame(frame)
-        h, w = frame.depth.shape
+    def _process(self, frame: Frame, c2w: np.ndarray | None, map_ids: np.ndarray | None,
+                 masks: torch.Tensor | None) -> FrameSemantics:
         t0 = time.perf_counter()
-        masks = validate_masks(self.segmenter.segment(frame), h, w, frame.index, self.cfg.min_mask_area)
+        if masks is None:
+            masks = self.segment(frame)
+        else:
+            _check_frame(frame)
         t1 = time.perf_counter()
         if masks.shape[0] == 0:
             warnings.warn(f"frame {frame.index}: the segmenter found no mask", stacklevel=3)
@@ -86,8 +105,10 @@ class SemanticFrontEnd:
             )
             masks, feats = masks[~bad], feats[~bad]
         feats = feats / feats.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        index = mask_index_map(masks)
+        prior = mask_overlaps(index, masks.shape[0], map_ids) if map_ids is not None and masks.shape[0] else None
         t2 = time.perf_counter()
-        labels = self.tracker.label_frame(feats, frame.index)
+        labels = self.tracker.label_frame(feats, frame.index, prior)
         t3 = time.perf_counter()
         self.timings["segment"] += t1 - t0
         self.timings["encode"] += t2 - t1
@@ -98,11 +119,12 @@ class SemanticFrontEnd:
             masks=masks,
             features=feats,
             labels=labels,
-            instance_map=paint_instance_map(masks, labels),
+            instance_map=paint_from_index(index, labels),
             updated=False,
             scores=torch.full((labels.numel(),), torch.nan),
         )
         self._pending[frame.index] = sem
+        self._index[frame.index] = index
         self._collect(self.tracker.pop_updates())
         return sem
 
@@ -127,16 +149,49 @@ class SemanticFrontEnd:
         updated.extend(self.flush())
         return per_frame, updated
 
+    def pop_merges(self) -> dict[int, int]:
+        """Instance ids the consistency graph merged into others (src -> dst) since the last call."""
+        return self.tracker.pop_merges()
+
+    def state_dict(self) -> dict:
+        """The front end's state between frames (tensors, numbers and lists only): the tracker's
+        memory bank, open window and id counter, the masks of the frames waiting for their
+        window's update (as index maps), timings. Pop the ready results first."""
+        if self._ready:
+            raise RuntimeError("pop the front end's updated frames before saving its state")
+        pending = []
+        for i, sem in self._pending.items():
+            pending.append({"frame_index": i, "index": torch.from_numpy(self._index[i].astype(np.int16 if sem.masks.shape[0] < 2**15 else np.int32)),
+                            "num_masks": int(sem.masks.shape[0]), "features": sem.features, "labels": sem.labels})
+        return {"tracker": self.tracker.state_dict(), "pending": pending, "timings": dict(self.timings),
+                "frames_seen": self.frames_seen}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.tracker.load_state_dict(state["tracker"])
+        self._pending, self._index, self._ready = {}, {}, []
+        for d in state["pending"]:
+            i = int(d["frame_index"])
+            index = d["index"].numpy().astype(np.int32)
+            masks = torch.from_numpy(index[None] == np.arange(int(d["num_masks"]))[:, None, None])
+            labels = d["labels"].long()
+            self._index[i] = index
+            self._pending[i] = FrameSemantics(frame_index=i, masks=masks, features=d["features"].float(), labels=labels,
+                                              instance_map=paint_from_index(index, labels), updated=False,
+                                              scores=torch.full((labels.numel(),), torch.nan))
+        self.timings = {k: float(v) for k, v in state["timings"].items()}
+        self.frames_seen = int(state["frames_seen"])
+
     def _collect(self, updates: list[WindowUpdate]) -> None:
         for upd in updates:
             sem = self._pending.pop(upd.frame_index)
+            index = self._index.pop(upd.frame_index)
             self._ready.append(
                 FrameSemantics(
                     frame_index=sem.frame_index,
                     masks=sem.masks,
                     features=sem.features,
                     labels=upd.labels,
-                    instance_map=paint_instance_map(sem.masks, upd.labels),
+                    instance_map=paint_from_index(index, upd.labels),
                     updated=True,
                     scores=upd.scores,
                 )

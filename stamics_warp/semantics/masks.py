@@ -66,6 +66,26 @@ def validate_masks(masks: torch.Tensor | np.ndarray, height: int, width: int, fr
     return m
 
 
+def mask_index_map(masks: torch.Tensor) -> np.ndarray:
+    """Which mask each pixel shows: a smaller mask wins where masks overlap.
+
+    Args:
+        masks: [M, H, W] bool.
+    Returns:
+        [H, W] int32 index into ``masks``, -1 where no mask covers the pixel.
+    """
+    h, w = masks.shape[1:]
+    out = np.full((h, w), -1, dtype=np.int32)
+    if masks.shape[0] == 0:
+        return out
+    area = masks.flatten(1).sum(1)
+    order = torch.argsort(area, descending=True, stable=True)  # paint large first so small ones stay visible
+    m = masks[order].cpu().numpy()
+    for mi, k in zip(m, order.tolist()):
+        out[mi] = k
+    return out
+
+
 def paint_instance_map(masks: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
     """Per-pixel ids from possibly overlapping masks; a smaller mask wins where they overlap.
 
@@ -75,17 +95,35 @@ def paint_instance_map(masks: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
     Returns:
         [H, W] int32, 0 where no mask.
     """
-    h, w = masks.shape[1:]
-    out = np.zeros((h, w), dtype=np.int32)
-    if masks.shape[0] == 0:
-        return out
-    area = masks.flatten(1).sum(1)
-    order = torch.argsort(area, descending=True)  # paint large first so small ones stay visible
-    m = masks[order].cpu().numpy()
-    lab = labels[order].cpu().numpy().astype(np.int32)
-    for mi, li in zip(m, lab):
-        out[mi] = li
-    return out
+    return paint_from_index(mask_index_map(masks), labels)
+
+
+def paint_from_index(index_map: np.ndarray, labels: torch.Tensor) -> np.ndarray:
+    """[H, W] int32 ids of an index map (:func:`mask_index_map`) given each mask's label [M]."""
+    lut = np.concatenate([[0], labels.cpu().numpy().astype(np.int32)]).astype(np.int32)
+    return lut[index_map + 1]
+
+
+def mask_overlaps(index_map: np.ndarray, num_masks: int, ids: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Share of each mask's pixels on each id of an id image (the map's prior for the tracker).
+
+    Args:
+        index_map: [H, W] int32 winning mask per pixel (-1 none), :func:`mask_index_map`.
+        num_masks: M.
+        ids: [H, W] int ids shown there (0 = none, ignored as an id but counted in the area).
+    Returns:
+        ids [K] int64 (the non-zero ids present) and overlap [M, K] float32 in [0, 1].
+    """
+    if ids.shape != index_map.shape:
+        raise ValueError(f"id image {ids.shape} and masks {index_map.shape} differ in size")
+    uniq, slot = np.unique(np.asarray(ids).astype(np.int64), return_inverse=True)
+    slot = slot.reshape(index_map.shape)
+    covered = index_map >= 0
+    counts = np.bincount(index_map[covered].astype(np.int64) * uniq.size + slot[covered],
+                         minlength=num_masks * uniq.size).reshape(num_masks, uniq.size)
+    area = np.maximum(counts.sum(1, keepdims=True), 1)
+    keep = uniq != 0
+    return torch.from_numpy(uniq[keep]), torch.from_numpy((counts[:, keep] / area).astype(np.float32))
 
 
 def masks_from_instance_map(ids: np.ndarray, min_area: int = 1) -> tuple[torch.Tensor, np.ndarray]:

@@ -12,6 +12,12 @@ per-frame labels only know the instances committed before the window, and the wi
 association is left entirely to the graph (the paper's split of the work). When the window is full,
 the consistency graph updates the window's labels (consistency.update_labels) and the memory
 bank is rewritten from the updated labels.
+
+A mask may also come with a *prior* from the 3D map: the share of its pixels where the map,
+rendered at the frame's pose, shows instance k (``label_frame(..., prior=(ids, overlap))``).
+Where that share reaches ``map_overlap`` the mask may take id k even when its feature missed
+the memory: the map remembers where an object is after its features have moved on (a sliver
+at the border, a view from an unseen side).
 """
 from __future__ import annotations
 
@@ -50,6 +56,15 @@ class InstanceMemory:
         features: [B, D] stored features; owners: [B] int64 instance id of each row;
         stamps: [B] int64 insertion counter (FIFO order).
     """
+
+    def state_dict(self) -> dict:
+        return {"features": self.features, "owners": self.owners, "stamps": self.stamps, "clock": self._clock}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.features = state["features"]
+        self.owners = state["owners"].long()
+        self.stamps = state["stamps"].long()
+        self._clock = int(state["clock"])
 
     def __init__(self, memory_size: int, novelty: float = 0.98) -> None:
         self.memory_size = memory_size
@@ -169,6 +184,7 @@ class InstanceTracker:
         self._window: list[_Pending] = []
         self._anchors: list[_Pending] = []
         self._updates: list[WindowUpdate] = []
+        self._merges: dict[int, int] = {}
         self.last_result: ConsistencyResult | None = None
 
     def _provisional(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,12 +193,17 @@ class InstanceTracker:
             return torch.zeros((0, 0)), torch.zeros(0, dtype=torch.int64)
         return torch.cat([p.features for p in self._window]), torch.cat([p.labels for p in self._window])
 
-    def label_frame(self, features: torch.Tensor, frame_index: int) -> torch.Tensor:
+    def label_frame(self, features: torch.Tensor, frame_index: int,
+                    prior: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Per-frame labels of one frame's masks; closes the window when it is full.
 
         Args:
             features: [M, D] unit features (M may be 0).
             frame_index: the frame's index (used in messages and results).
+            prior: (ids [K] int64, overlap [M, K]) the share of each mask's pixels where the map
+                shows instance ids[k]; a share of at least ``cfg.map_overlap`` makes that id
+                eligible for the mask (similarity raised to ``match_tau`` plus a tie-breaker in
+                the share), a better feature match elsewhere still wins.
         Returns:
             [M] int64 instance ids (per-frame labels, before the window update).
         """
@@ -207,6 +228,8 @@ class InstanceTracker:
                 cols = torch.searchsorted(all_ids, pids)
                 full[:, cols] = torch.maximum(full[:, cols], psim)
                 ids, sim = all_ids, full
+            if prior is not None and prior[0].numel():
+                ids, sim = _with_prior(ids, sim, prior, self.cfg.map_overlap, self.cfg.match_tau)
             if ids.numel():
                 s = sim.numpy()
                 r, c = linear_sum_assignment(-s)
@@ -220,6 +243,11 @@ class InstanceTracker:
         if len(self._window) >= self.cfg.window_size:
             self._close_window()
         return labels.clone()
+
+    def pop_merges(self) -> dict[int, int]:
+        """Ids merged into others (src -> dst, chains resolved) since the last call."""
+        out, self._merges = self._merges, {}
+        return out
 
     def pop_updates(self) -> list[WindowUpdate]:
         """WindowUpdates produced since the last call (frames of closed windows, in order)."""
@@ -247,6 +275,13 @@ class InstanceTracker:
         frames = torch.cat([torch.full((p.labels.numel(),), k, dtype=torch.int64) for k, p in enumerate(nodes)])
         fixed = torch.zeros(labels.numel(), dtype=torch.bool)
         fixed[:n_anchor] = True
+        if not self.cfg.consistency:  # the ablation without the graph: per-frame labels stand
+            for p in window:
+                self._updates.append(WindowUpdate(p.frame_index, p.labels, p.labels,
+                                                  torch.full((p.labels.numel(),), torch.nan)))
+                self.memory.add(p.features, p.labels)
+            self._anchors = self._keep_anchors(window)
+            return
         res = update_labels(
             feats,
             frames,
@@ -263,6 +298,10 @@ class InstanceTracker:
         self.next_id = max(self.next_id, int(new_labels.max()) + 1)
         for src, dst in res.merges.items():
             self.memory.rename(src, dst)
+            for k, v in list(self._merges.items()):  # an earlier merge into src now ends at dst
+                if v == src:
+                    self._merges[k] = dst
+            self._merges[src] = dst
         scores = res.scores.cpu()
         offset = n_anchor
         for p, sz in zip(window, sizes):
@@ -278,6 +317,54 @@ class InstanceTracker:
     def _keep_anchors(self, window: list[_Pending]) -> list[_Pending]:
         k = self.cfg.anchor_frames
         return [p for p in window[-k:]] if k > 0 else []
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue (tensors, numbers and lists only)."""
+        if self._updates:
+            raise RuntimeError("pop the tracker's updates before saving its state")
+
+        def pending(items: list[_Pending]) -> list[dict]:
+            return [{"frame_index": p.frame_index, "features": p.features, "labels": p.labels} for p in items]
+
+        return {"memory": self.memory.state_dict(), "next_id": self.next_id, "window": pending(self._window),
+                "anchors": pending(self._anchors),
+                "merges": {"src": torch.tensor(list(self._merges), dtype=torch.int64),
+                           "dst": torch.tensor(list(self._merges.values()), dtype=torch.int64)}}
+
+    def load_state_dict(self, state: dict) -> None:
+        def pending(items: list[dict]) -> list[_Pending]:
+            return [_Pending(int(d["frame_index"]), d["features"].float(), d["labels"].long()) for d in items]
+
+        self.memory.load_state_dict(state["memory"])
+        self.next_id = int(state["next_id"])
+        self._window = pending(state["window"])
+        self._anchors = pending(state["anchors"])
+        self._merges = dict(zip(state["merges"]["src"].tolist(), state["merges"]["dst"].tolist()))
+        self._updates = []
+
+
+def _with_prior(ids: torch.Tensor, sim: torch.Tensor, prior: tuple[torch.Tensor, torch.Tensor], min_overlap: float,
+                match_tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Join the map's prior into the similarity table.
+
+    Args:
+        ids: [K] known ids; sim: [M, K] their similarities.
+        prior: (ids [K2], overlap [M, K2]).
+    Returns:
+        (ids [K3] the union, sorted; sim [M, K3]) where a share >= ``min_overlap`` lifts the
+        similarity to at least match_tau + 0.1 (share - min_overlap).
+    """
+    pids, overlap = prior
+    all_ids = torch.unique(torch.cat([ids, pids.long()]))
+    m = sim.shape[0]
+    full = torch.full((m, all_ids.numel()), -2.0)
+    if ids.numel():
+        full[:, torch.searchsorted(all_ids, ids)] = sim
+    cols = torch.searchsorted(all_ids, pids.long())
+    lifted = torch.where(overlap >= min_overlap, match_tau + 0.1 * (overlap - min_overlap), torch.full_like(overlap, -2.0))
+    full[:, cols] = torch.maximum(full[:, cols], lifted.float())
+    return all_ids, full
 
 
 def warn_frame(frame_index: int, message: str) -> None:

@@ -1,0 +1,523 @@
+"""Semantics in the map: the front end inside the SLAM loop, the frames' semantic targets, and
+the instance ids decoded from the map's channels.
+
+Per frame, after tracking (stamics_warp.slam):
+
+1. ``rendered_ids(render, depth)``: the instance ids the map shows at the tracked pose (its
+   channels decoded, where the map covers the pixel and its depth agrees with the frame's);
+2. ``observe(frame, c2w, map_ids)``: the front end labels the frame's masks with the tracked
+   pose (``map_ids`` as the association's prior); its per-frame labels are the frame's target at
+   once. When the consistency graph closes a window, S_updated replaces the targets of that
+   window's frames (keyframes included), ids merged into others are renamed everywhere
+   (targets, and the Gaussians: ``recode_merged``), and the window's frames are handed back for
+   the mapper's consistency iterations (``pop_closed``).
+3. ``decode_gaussians(gmap)``: each Gaussian's instance and class ids from its own channels.
+
+Targets live as [H, W] int64 id images on the map's device, and only for the frames still held
+(keyframes, and the frames of the open window); every frame's final target is also written to
+``<out>/semantics/instance%06d.png`` (uint16 S_updated, written once its window has closed; a
+later merge is recorded in ``aliases`` rather than by rewriting files).
+"""
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from stamics_warp.data.frame import Frame
+from stamics_warp.data.labels import SceneLabels
+from stamics_warp.semantics.codes import InstanceCodes
+from stamics_warp.semantics.config import SemanticsConfig
+from stamics_warp.semantics.frontend import SemanticFrontEnd
+
+#: Folder of the output where every frame's final target is written.
+TARGETS_DIR = "semantics"
+ALIASES_NAME = "aliases.json"
+#: Depth agreement (relative) a pixel of the map's render needs to vote in the association prior.
+PRIOR_DEPTH_TOLERANCE = 0.05
+#: Silhouette a pixel of the map's render needs to vote in the association prior.
+PRIOR_MIN_SILHOUETTE = 0.9
+#: Silhouette below which a pixel of a decoded render shows no instance.
+RENDER_MIN_SILHOUETTE = 0.5
+#: A predicted instance takes a ground-truth instance's class when it covers it on more than this
+#: share of the predicted instance's pixels.
+NAME_MAJORITY = 0.5
+#: A frame's labels count as changed by the graph when S_updated differs from its per-frame
+#: labels on more than this share of its labelled pixels (its consistency iterations then run).
+CHANGED_SHARE = 0.005
+
+
+@dataclass
+class SemanticTarget:
+    """One frame's semantic target.
+
+    Attributes:
+        ids: [H, W] int64 instance id per pixel (0 = no target), on the map's device.
+        updated: True once it is the consistency graph's S_updated (the frame's window closed).
+    """
+
+    ids: torch.Tensor
+    updated: bool = False
+
+
+@dataclass
+class InstanceClass:
+    """What an instance is called.
+
+    Attributes:
+        class_id: the run's class id (the labels table's where it names the instance).
+        class_name: its name (``instance_<id>`` where nothing names it).
+        source: "labels" (named through the data's ground truth) or "none".
+    """
+
+    class_id: int
+    class_name: str
+    source: str
+
+
+def encode_id_image(ids: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """A [H, W] id image (ids < 65536) as PNG bytes in a uint8 tensor (for checkpoints)."""
+    a = ids.cpu().numpy() if isinstance(ids, torch.Tensor) else np.asarray(ids)
+    if a.size and (a.min() < 0 or a.max() > 65535):
+        raise ValueError(f"instance ids must lie in 0..65535 to be stored, got {a.min()}..{a.max()}")
+    ok, buf = cv2.imencode(".png", a.astype(np.uint16))
+    if not ok:
+        raise RuntimeError("PNG encoding of an id image failed")
+    return torch.from_numpy(buf.reshape(-1).copy())
+
+
+def decode_id_image(data: torch.Tensor, source: str = "checkpoint") -> np.ndarray:
+    """Inverse of :func:`encode_id_image`. Returns [H, W] int64."""
+    img = cv2.imdecode(data.numpy().astype(np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise ValueError(f"{source}: a stored instance image is corrupt")
+    return img.astype(np.int64)
+
+
+def write_png_atomic(path: Path, image: np.ndarray) -> None:
+    """Write a PNG through a temporary file in the same folder (never a half-written file)."""
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    if not cv2.imwrite(str(tmp), image):
+        raise OSError(f"could not write {path}")
+    os.replace(tmp, path)
+
+
+def resolve_alias(i: int, aliases: dict[int, int]) -> int:
+    seen = set()
+    while i in aliases and i not in seen:
+        seen.add(i)
+        i = aliases[i]
+    return i
+
+
+def working_frame(frame: Frame, width: int) -> tuple[Frame, int]:
+    """The frame the front end sees: downsampled by an integer factor to about ``width`` pixels
+    across (colour by area, depth and ground-truth instances by taking each block's first
+    pixel, as the RGB-D segmenter does itself). Returns (frame, factor)."""
+    H, W = frame.depth.shape
+    s = max(1, int(round(W / max(int(width), 1))))
+    if s == 1:
+        return frame, 1
+    h, w = H // s, W // s
+    sub = (slice(0, h * s, s), slice(0, w * s, s))
+    return Frame(index=frame.index, timestamp=frame.timestamp,
+                 rgb=cv2.resize(frame.rgb, (w, h), interpolation=cv2.INTER_AREA),
+                 depth=np.ascontiguousarray(frame.depth[sub]), intrinsics=frame.intrinsics.scaled(w, h), c2w=frame.c2w,
+                 instance_ids=None if frame.instance_ids is None else np.ascontiguousarray(frame.instance_ids[sub]),
+                 instance_classes=frame.instance_classes), s
+
+
+def upsample_ids(ids: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
+    """[H, W] id image of a frame downsampled by ``factor`` (:func:`working_frame`) at full size
+    ``shape`` (each block repeated; rows and columns past the last whole block copy their neighbours)."""
+    if factor == 1 and ids.shape == tuple(shape):
+        return ids
+    full = np.repeat(np.repeat(ids, factor, axis=0), factor, axis=1)
+    return np.pad(full, ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1])), mode="edge")
+
+
+def read_targets(out_dir: str | Path, frames: list[int]) -> dict[int, np.ndarray]:
+    """The final targets a run wrote (``<out>/semantics``), merges applied.
+
+    Returns:
+        frame index -> [H, W] int64 ids, for the requested frames that have a target file.
+    """
+    folder = Path(out_dir) / TARGETS_DIR
+    aliases: dict[int, int] = {}
+    alias_file = folder / ALIASES_NAME
+    if alias_file.is_file():
+        try:
+            aliases = {int(k): int(v) for k, v in json.loads(alias_file.read_text()).items()}
+        except (ValueError, AttributeError) as exc:
+            raise ValueError(f"{alias_file}: not a valid alias table ({exc})") from None
+    out = {}
+    for i in frames:
+        path = folder / f"instance{i:06d}.png"
+        if not path.is_file():
+            continue
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 2:
+            raise ValueError(f"{path}: cannot read the instance image")
+        ids = img.astype(np.int64)
+        if aliases:
+            uniq, inv = np.unique(ids, return_inverse=True)
+            ids = np.array([resolve_alias(int(u), aliases) for u in uniq], np.int64)[inv].reshape(ids.shape)
+        out[i] = ids
+    return out
+
+
+class MapSemantics:
+    """The SLAM loop's semantic state (see the module docstring).
+
+    Args:
+        cfg: the semantics config (``enabled`` is the caller's business).
+        device: the map's device.
+        out_dir: the run's output folder (targets are written to ``out_dir/semantics``), or
+            None to write nothing.
+        labels: the data's instance/class table (labels.json), used to name instances.
+        frontend: a ready front end (default: built from ``cfg``).
+        background: segment frames in a worker thread (``prefetch``) while the caller tracks
+            them: on a GPU the host mostly waits during tracking, and the segmenter needs no pose.
+    """
+
+    def __init__(self, cfg: SemanticsConfig, device: torch.device, out_dir: str | Path | None = None,
+                 labels: SceneLabels | None = None, frontend: SemanticFrontEnd | None = None,
+                 background: bool = False) -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.frontend = frontend if frontend is not None else SemanticFrontEnd(cfg)
+        self.codes = InstanceCodes(cfg.channels, min_dot=cfg.decode_min_dot)
+        self.labels = labels
+        self.targets: dict[int, SemanticTarget] = {}
+        self.open_window: list[int] = []  # frames labelled but not yet updated
+        self.closed: list[int] = []  # frames of windows closed since pop_closed()
+        self.changed: list[int] = []  # ... among them those whose labels the graph changed
+        self.aliases: dict[int, int] = {}  # src -> dst of every merge
+        self.skipped: list[int] = []  # frames skipped for semantics (warned)
+        self._votes: dict[tuple[int, int], int] = {}  # (predicted id, gt id) -> pixels, for names
+        self._pending_merges: dict[int, int] = {}
+        self._gt: dict[int, np.ndarray] = {}  # ground-truth instances of the open window's frames
+        self._shape: tuple[int, int] | None = None  # the frames' full size
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="segment") if background else None
+        self._segmenting: tuple[int, Future] | None = None
+        self.folder = Path(out_dir) / TARGETS_DIR if out_dir is not None else None
+        if self.folder is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------------ per frame
+    def rendered_ids(self, features: torch.Tensor, silhouette: torch.Tensor, depth_render: torch.Tensor | None = None,
+                     depth_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """The instance ids a render shows.
+
+        Args:
+            features: [H, W, C] rendered S; silhouette: [H, W].
+            depth_render: [H, W] rendered depth (raw sum) and depth_obs: [H, W] observed; with
+                both, only pixels whose depths agree (within 5%) and that the map covers (0.9)
+                show an id: the prior for the association. Without, every pixel the map covers
+                at least half shows its decoded id: the map's instance render.
+        Returns:
+            [H, W] int64 ids on the render's device (0 = none).
+        """
+        sil = silhouette.detach()
+        ids = self.codes.decode(features.detach() / sil.clamp_min(1e-3).unsqueeze(-1))
+        if depth_render is None or depth_obs is None:
+            return torch.where(sil >= RENDER_MIN_SILHOUETTE, ids, torch.zeros_like(ids))
+        mean_depth = depth_render.detach() / sil.clamp_min(1e-3)
+        agree = (sil >= PRIOR_MIN_SILHOUETTE) & (depth_obs > 0) & \
+            ((mean_depth - depth_obs).abs() <= PRIOR_DEPTH_TOLERANCE * depth_obs)
+        return torch.where(agree, ids, torch.zeros_like(ids))
+
+    def prefetch(self, frame: Frame) -> None:
+        """Start segmenting ``frame`` in the worker thread (with ``background``; else nothing)."""
+        if self._worker is not None:
+            small, _ = working_frame(frame, self.cfg.frontend_width)
+            self._segmenting = (frame.index, self._worker.submit(self._segment, small))
+
+    def _segment(self, small: Frame) -> tuple[torch.Tensor | None, list, ValueError | None]:
+        with warnings.catch_warnings(record=True) as caught:  # re-issued on the caller's thread
+            warnings.simplefilter("always")
+            try:
+                return self.frontend.segment(small), caught, None
+            except ValueError as exc:
+                return None, caught, exc
+
+    def observe(self, frame: Frame, c2w: np.ndarray, map_ids: torch.Tensor | None = None) -> SemanticTarget | None:
+        """Label one frame (per-frame labels) and take in every window the graph closed.
+
+        Args:
+            frame: the frame (colour, depth, and ground-truth instances where the data has them).
+            c2w: [4, 4] its tracked camera-to-world pose.
+            map_ids: [H, W] ids the map shows there (``rendered_ids`` with depths), or None.
+        Returns:
+            The frame's target, or None when the frame was skipped for semantics (warned).
+        """
+        full_shape = frame.depth.shape
+        self._shape = full_shape
+        small, s = working_frame(frame, self.cfg.frontend_width)
+        prior = None
+        if map_ids is not None and self.cfg.map_association:
+            prior = map_ids.cpu().numpy()[: small.depth.shape[0] * s: s, : small.depth.shape[1] * s: s]
+        masks = None
+        try:
+            if self._segmenting is not None and self._segmenting[0] == frame.index:
+                masks, caught, error = self._segmenting[1].result()
+                self._segmenting = None
+                for w in caught:
+                    warnings.warn(w.message, w.category, stacklevel=2)
+                if error is not None:
+                    raise error
+            sem = self.frontend.process(small, c2w=c2w, map_ids=prior, masks=masks)
+        except ValueError as exc:
+            warnings.warn(f"frame {frame.index}: skipped for semantics ({exc})", RuntimeWarning, stacklevel=2)
+            self.skipped.append(frame.index)
+            target = None
+        else:
+            self.codes.add(sem.labels.tolist())
+            ids = upsample_ids(sem.instance_map, s, full_shape)
+            target = SemanticTarget(torch.from_numpy(ids).to(self.device).long(), updated=False)
+            self.targets[frame.index] = target
+            self.open_window.append(frame.index)
+            if frame.instance_ids is not None:
+                self._gt[frame.index] = frame.instance_ids
+        self._take(self.frontend.pop_updated(), self.frontend.pop_merges())
+        return target
+
+    def flush(self) -> None:
+        """Close the last (partial) window."""
+        self._take(self.frontend.flush(), self.frontend.pop_merges())
+
+    def _take(self, updated, merges: dict[int, int]) -> None:
+        for src, dst in merges.items():
+            self.aliases[src] = dst
+            for k, v in list(self.aliases.items()):
+                if v == src:
+                    self.aliases[k] = dst
+            self._pending_merges[src] = dst
+            self.codes.add([dst])
+            self.codes.retire(src)
+            for t in self.targets.values():
+                t.ids[t.ids == src] = dst
+        for sem in updated:
+            i = sem.frame_index
+            self.codes.add(sem.labels.tolist())
+            final = upsample_ids(sem.instance_map, self._factor(sem.instance_map.shape), self._shape)
+            ids = torch.from_numpy(final).to(self.device).long()
+            changed = False
+            if i in self.targets:
+                before = self.targets[i].ids
+                labelled = int(((before > 0) | (ids > 0)).sum())
+                changed = int((before != ids).sum()) > CHANGED_SHARE * max(labelled, 1)
+                self.targets[i].ids = ids
+                self.targets[i].updated = True
+            if i in self.open_window:
+                self.open_window.remove(i)
+                self.closed.append(i)
+                if changed:
+                    self.changed.append(i)
+            if self.folder is not None:
+                write_png_atomic(self.folder / f"instance{i:06d}.png", final.astype(np.uint16))
+            gt = self._gt.pop(i, None)
+            if gt is not None:
+                self._vote(final, gt)
+        if merges and self.folder is not None:
+            tmp = self.folder / f".{ALIASES_NAME}.tmp"
+            tmp.write_text(json.dumps({str(k): v for k, v in sorted(self.aliases.items())}))
+            os.replace(tmp, self.folder / ALIASES_NAME)
+
+    def _factor(self, small_shape: tuple[int, int]) -> int:
+        return max(1, self._shape[1] // small_shape[1]) if self._shape is not None else 1
+
+    def pop_merges(self) -> dict[int, int]:
+        """Merges (src -> dst) since the last call, for ``recode_merged`` on the map."""
+        out, self._pending_merges = self._pending_merges, {}
+        return out
+
+    def pop_closed(self) -> tuple[list[int], list[int]]:
+        """Frames whose window closed since the last call (their targets are S_updated now), and
+        those among them whose labels the graph changed."""
+        out, changed, self.closed, self.changed = self.closed, self.changed, [], []
+        return out, changed
+
+    def release(self, frame_index: int) -> None:
+        """Forget a frame's target (a frame that is no keyframe, once its window is done)."""
+        if frame_index not in self.open_window:
+            self.targets.pop(frame_index, None)
+
+    def target(self, frame_index: int) -> SemanticTarget | None:
+        return self.targets.get(frame_index)
+
+    # ------------------------------------------------------------------ the map
+    def initial_features(self, target: SemanticTarget | None, shape: tuple[int, int]) -> torch.Tensor:
+        """[H, W, C] the codes new Gaussians at each pixel start with (zeros without a target)."""
+        if target is None:
+            return torch.zeros(*shape, self.cfg.channels, device=self.device)
+        return self.codes.encode(target.ids)
+
+    def label_unlabelled(self, features: torch.Tensor, means: torch.Tensor, w2c: torch.Tensor, intrinsics,
+                         target: SemanticTarget, depth: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """Give Gaussians that carry no instance yet the code of the target pixel they sit on.
+
+        A Gaussian made where no mask covered its pixel starts with zero channels; when a later
+        frame labels the surface it lies on, it takes that label's code at once (as a new
+        Gaussian takes its pixel's), instead of waiting for the semantic loss to grow it from
+        zero. Only Gaussians whose centre projects inside the frame onto a pixel with a target and
+        whose depth agrees with the observed one within 5% (visible there, not hidden behind)
+        are touched; labelled Gaussians are left to the losses.
+        Args:
+            features: [N, C]; means: [N, 3]; w2c: [4, 4]; intrinsics: the frame's camera;
+            target: the frame's target; depth: [H, W] observed depth.
+        Returns:
+            (features [N, C], number of Gaussians labelled).
+        """
+        if features.shape[0] == 0:
+            return features, 0
+        K = intrinsics
+        with torch.no_grad():
+            unlabelled = self.codes.decode(features.detach()) == 0
+            p = means.detach() @ w2c[:3, :3].T + w2c[:3, 3]
+            z = p[:, 2]
+            u = torch.round(K.fx * p[:, 0] / z.clamp_min(1e-6) + K.cx).long()
+            v = torch.round(K.fy * p[:, 1] / z.clamp_min(1e-6) + K.cy).long()
+            inside = unlabelled & (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+            uc, vc = u.clamp(0, K.width - 1), v.clamp(0, K.height - 1)
+            d_obs = depth[vc, uc]
+            ids = target.ids[vc, uc]
+            take = inside & (ids > 0) & (d_obs > 0) & ((z - d_obs).abs() <= PRIOR_DEPTH_TOLERANCE * d_obs)
+            count = int(take.sum())
+            if count == 0:
+                return features, 0
+            out = features.detach().clone()
+            out[take] = self.codes.encode(ids[take])
+        return out, count
+
+    def recode_merged(self, features: torch.Tensor, merges: dict[int, int]) -> torch.Tensor:
+        """Gaussians' channels with every merged id's code moved to the id it merged into.
+
+        A Gaussian decoding to ``src`` has its projection on src's code moved onto dst's code:
+        f + <f, e_src> (e_dst - e_src); the others are left alone.
+        Args:
+            features: [N, C].
+        Returns:
+            [N, C] (a new tensor; the input when there is nothing to do).
+        """
+        if not merges or features.shape[0] == 0:
+            return features
+        out = features.detach().clone()
+        ids_before = self.codes.decode(out, revive=frozenset(merges))  # against the codes as they were
+        for src, dst in merges.items():
+            sel = ids_before == src
+            if not bool(sel.any()):
+                continue
+            a = self.codes.code(src).to(out.device)
+            b = self.codes.code(resolve_alias(dst, self.aliases)).to(out.device)
+            proj = out[sel] @ a
+            out[sel] = out[sel] + proj[:, None] * (b - a)[None]
+        return out
+
+    def instance_classes(self) -> dict[int, InstanceClass]:
+        """Every live instance's class: the data's labels where they name it, else its own.
+
+        A predicted instance is named after the ground-truth instance it covers on more than half
+        of its pixels (over every frame with ground truth), whose class the labels table gives;
+        other instances get ``instance_<id>`` and class ids after the table's.
+        """
+        live = [i for i in self.codes.ids if i not in self.codes.retired]
+        votes: dict[int, dict[int, int]] = {}
+        for (p, g), n in self._votes.items():
+            votes.setdefault(resolve_alias(p, self.aliases), {}).setdefault(g, 0)
+            votes[resolve_alias(p, self.aliases)][g] += n
+        table = self.labels
+        next_class = 1 + max(table.class_names, default=0) if table is not None else 1
+        out: dict[int, InstanceClass] = {}
+        for i in live:
+            named = None
+            v = votes.get(i)
+            if v and table is not None:
+                total = sum(v.values())
+                g, n = max(v.items(), key=lambda kv: kv[1])
+                if g != 0 and n > NAME_MAJORITY * total and g in table.instance_classes:
+                    named = InstanceClass(int(table.instance_class_ids[g]), table.instance_classes[g], "labels")
+            if named is None:
+                named = InstanceClass(next_class, f"instance_{i}", "none")
+                next_class += 1
+            out[i] = named
+        return out
+
+    def decode_gaussians(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[int, str], dict[int, str]]:
+        """Instance and class ids of Gaussians from their own channels.
+
+        Args:
+            features: [N, C].
+        Returns:
+            instance_ids [N] int64 (-1: none), class_ids [N] int64 (-1: none), class names
+            (class id -> name) and instance names (id -> ``<class>_<id>`` where a class is named,
+            else ``instance_<id>``) of those present.
+        """
+        ids = self.codes.decode(features.detach())
+        classes = self.instance_classes()
+        lut_ids = torch.tensor(sorted(classes), dtype=torch.int64)
+        inst = torch.where(ids > 0, ids, torch.full_like(ids, -1))
+        cls = torch.full_like(ids, -1)
+        if lut_ids.numel():
+            dense = torch.full((int(lut_ids.max()) + 1,), -1, dtype=torch.int64)
+            dense[lut_ids] = torch.tensor([classes[int(i)].class_id for i in lut_ids], dtype=torch.int64)
+            known = (ids > 0) & (ids < dense.numel())
+            cls[known] = dense.to(ids.device)[ids[known]]
+        present = set(cls[cls >= 0].unique().tolist())
+        names = {c.class_id: c.class_name for c in classes.values() if c.class_id in present}
+        instances = {}
+        for i in inst[inst > 0].unique().tolist():
+            c = classes.get(int(i))
+            instances[int(i)] = f"{c.class_name}_{i}" if c is not None and c.source == "labels" else f"instance_{i}"
+        return inst, cls, names, instances
+
+    def _vote(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        if pred.shape != gt.shape:
+            return
+        key = pred.astype(np.int64) * 65536 + gt.astype(np.int64)
+        uniq, counts = np.unique(key[pred > 0], return_counts=True)
+        for k, n in zip(uniq.tolist(), counts.tolist()):
+            pk = (k // 65536, k % 65536)
+            self._votes[pk] = self._votes.get(pk, 0) + n
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Tensors, numbers, strings and lists only (checkpoints load with weights_only=True)."""
+        return {
+            "frontend": self.frontend.state_dict(),
+            "codes": self.codes.state_dict(),
+            "targets": [{"frame": i, "ids": encode_id_image(t.ids), "updated": t.updated} for i, t in self.targets.items()],
+            "open_window": list(self.open_window),
+            "closed": list(self.closed),
+            "changed": list(self.changed),
+            "aliases": {"src": torch.tensor(list(self.aliases), dtype=torch.int64),
+                        "dst": torch.tensor(list(self.aliases.values()), dtype=torch.int64)},
+            "pending_merges": {"src": torch.tensor(list(self._pending_merges), dtype=torch.int64),
+                               "dst": torch.tensor(list(self._pending_merges.values()), dtype=torch.int64)},
+            "skipped": list(self.skipped),
+            "votes": torch.tensor([[p, g, n] for (p, g), n in self._votes.items()], dtype=torch.int64).reshape(-1, 3),
+            "gt_pending": [{"frame": i, "ids": encode_id_image(g)} for i, g in self._gt.items()],
+            "shape": list(self._shape) if self._shape is not None else None,
+        }
+
+    def load_state_dict(self, state: dict, source: str = "checkpoint") -> None:
+        self.frontend.load_state_dict(state["frontend"])
+        self.codes = InstanceCodes.from_state_dict(state["codes"])
+        self.targets = {int(d["frame"]): SemanticTarget(torch.from_numpy(decode_id_image(d["ids"], source)).to(self.device),
+                                                        bool(d["updated"])) for d in state["targets"]}
+        self.open_window = [int(i) for i in state["open_window"]]
+        self.closed = [int(i) for i in state["closed"]]
+        self.changed = [int(i) for i in state["changed"]]
+        self.aliases = dict(zip(state["aliases"]["src"].tolist(), state["aliases"]["dst"].tolist()))
+        self._pending_merges = dict(zip(state["pending_merges"]["src"].tolist(), state["pending_merges"]["dst"].tolist()))
+        self.skipped = [int(i) for i in state["skipped"]]
+        self._votes = {(int(p), int(g)): int(n) for p, g, n in state["votes"].tolist()}
+        self._gt = {int(d["frame"]): decode_id_image(d["ids"], source) for d in state["gt_pending"]}
+        self._shape = tuple(state["shape"]) if state["shape"] is not None else None

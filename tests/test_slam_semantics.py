@@ -1,0 +1,171 @@
+"""Semantics inside the SLAM loop (CPU, small generated scene): decoded instances against ground
+truth, the USD a DCC user opens, resuming the front end's state, and frames the front end cannot use."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from stamics_warp.data import DatasetKind, LoadOptions, open_dataset
+from stamics_warp.slam import load_checkpoint, run_slam
+from test_slam import FRAMES, small_config, small_scene  # noqa: F401  (the fixture)
+
+
+def semantic_config(scene, *extra):
+    return small_config(scene, "semantics.enabled=true", "semantics.segmenter=gt", "output.export_usd=true", *extra)
+
+
+@pytest.fixture(scope="module")
+def semantic_run(small_scene, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("semantic") / "run"
+    return run_slam(semantic_config(small_scene), out, progress=False)
+
+
+def test_decoded_instances_match_ground_truth(semantic_run, small_scene):  # noqa: F811
+    m = semantic_run.metrics
+    # the map's decoded instance renders against the generated scene's instance images
+    # 96x72 pixels: slivers at the border (1-2 px wide) are most of what the map misses (the demo
+    # scene, docs/semantics.md, reaches 0.98 with these masks)
+    assert m["semantic_miou"] > 0.75, m
+    assert m["semantic_consistency"] >= 0.9, m
+    assert m["semantic_agreement"] > 0.95, m
+    assert m["semantic_gt_instances"] >= 2
+    # every Gaussian decoded from its own channels: most carry an instance, and the ids are the run's
+    gmap = semantic_run.gmap
+    assert float((gmap.instance_ids >= 0).float().mean()) > 0.95
+    assert set(gmap.instance_ids[gmap.instance_ids >= 0].unique().tolist()) <= set(gmap.instance_names)
+    # class names come from the scene's labels.json through the ground truth each instance covers
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    truth = set(ds.labels.class_names.values())
+    assert set(gmap.class_names.values()) <= truth, gmap.class_names
+    # each Gaussian's class is that of the ground-truth instance at its pixel in the first frame
+    frame = ds[0]
+    w2c = torch.eye(4)
+    p = gmap.means @ w2c[:3, :3].T + w2c[:3, 3]
+    K = ds.intrinsics
+    u = (K.fx * p[:, 0] / p[:, 2] + K.cx).round().long()
+    v = (K.fy * p[:, 1] / p[:, 2] + K.cy).round().long()
+    inside = (p[:, 2] > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & (gmap.class_ids >= 0)
+    gt_instance = torch.from_numpy(frame.instance_ids)[v[inside], u[inside]]
+    gt_class = torch.tensor([ds.labels.instance_class_ids.get(int(i), -1) for i in gt_instance.tolist()])
+    agree = float((gt_class == gmap.class_ids[inside]).float().mean())
+    assert agree > 0.9, agree
+
+
+def test_outputs_carry_the_semantics(semantic_run):
+    out = semantic_run.out_dir
+    assert (out / "semantics_strip.png").is_file()
+    assert len(list((out / "semantics").glob("instance*.png"))) == FRAMES  # every frame's final target
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("semantic_miou", "semantic_consistency", "semantic_agreement", "seg_l1", "frontend_miou",
+                "semantics_seconds_per_frame"):
+        assert key in metrics, key
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["format"] == 2 and ckpt["semantics"] is not None
+    assert torch.equal(ckpt["map"]["instance_ids"], semantic_run.gmap.instance_ids)
+
+
+def test_usd_has_one_labelled_instancer_per_seen_instance(semantic_run, small_scene):  # noqa: F811
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom, UsdSemantics
+
+    from stamics_warp.export import export_usd
+
+    path = export_usd(semantic_run.gmap, semantic_run.out_dir / "check.usda")
+    stage = Usd.Stage.Open(str(path))
+    instancers = [p for p in Usd.PrimRange(stage.GetPrimAtPath("/World/Gaussians/Instancers")) if p.IsA(UsdGeom.PointInstancer)]
+    labelled = {}
+    for prim in instancers:
+        if not prim.HasAPI(UsdSemantics.LabelsAPI, "instance"):
+            continue
+        query = UsdSemantics.LabelsQuery("class", Usd.TimeCode.Default())
+        classes = query.ComputeUniqueInheritedLabels(prim)
+        labelled[prim.GetAttribute("stamics:instanceId").Get()] = (list(classes), prim)
+    # one labelled instancer per instance the map holds, under a class prim labelled with its name
+    assert set(labelled) == set(semantic_run.gmap.instance_ids[semantic_run.gmap.instance_ids >= 0].unique().tolist())
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    seen_gt = {int(i) for k in range(FRAMES) for i, n in zip(*np.unique(ds[k].instance_ids, return_counts=True))
+               if i and n >= 64}
+    assert len(labelled) >= len(seen_gt)
+    names = {c for classes, _ in labelled.values() for c in classes}
+    assert names <= set(ds.labels.class_names.values()) and names
+    # a DCC user selects "the ball" (or whatever class is there) by its class prim
+    some_class = sorted(names)[0]
+    selected = [prim for classes, prim in labelled.values() if some_class in classes]
+    assert selected and all(prim.GetParent().GetAttribute("stamics:className").Get() == some_class for prim in selected)
+
+
+def test_resume_restores_the_front_end_and_gives_the_same_result(small_scene, semantic_run, tmp_path):  # noqa: F811
+    cfg = semantic_config(small_scene)
+    out = tmp_path / "resumed"
+    run_slam(cfg, out, progress=False, stop_after=3)
+    state, _ = load_checkpoint(out / "checkpoint.pt", torch.device("cpu"))
+    assert state.semantics["frontend"]["pending"]  # the open window's frames travel with it
+    resumed = run_slam(cfg, out, progress=False, resume=True)
+    np.testing.assert_allclose(resumed.est_c2w, semantic_run.est_c2w, atol=1e-6)
+    torch.testing.assert_close(resumed.gmap.features, semantic_run.gmap.features)
+    assert torch.equal(resumed.gmap.instance_ids, semantic_run.gmap.instance_ids)
+    assert resumed.metrics["semantic_miou"] == pytest.approx(semantic_run.metrics["semantic_miou"])
+
+
+def test_old_checkpoint_format_is_refused_clearly(small_scene, tmp_path):  # noqa: F811
+    out = tmp_path / "old"
+    out.mkdir()
+    torch.save({"format": 1, "map": {}}, out / "checkpoint.pt")
+    with pytest.raises(ValueError, match="format 1.*format 2.*without --resume"):
+        run_slam(semantic_config(small_scene), out, progress=False, resume=True)
+
+
+class FlakySegmenter:
+    """The scene's own masks, except for one frame without any and one with masks of another size."""
+
+    def segment(self, frame):
+        from stamics_warp.semantics.masks import masks_from_instance_map
+
+        if frame.index == 2:
+            return torch.zeros(0, *frame.depth.shape, dtype=torch.bool)
+        if frame.index == 4:
+            return torch.ones(1, frame.depth.shape[0] + 1, frame.depth.shape[1], dtype=torch.bool)
+        return masks_from_instance_map(frame.instance_ids)[0]
+
+
+def test_frames_the_front_end_cannot_use_are_skipped_with_a_warning(small_scene, tmp_path, monkeypatch):  # noqa: F811
+    import stamics_warp.semantics.frontend as frontend
+
+    monkeypatch.setattr(frontend, "build_segmenter", lambda cfg: FlakySegmenter())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = run_slam(semantic_config(small_scene), tmp_path / "flaky", progress=False)
+    messages = [str(w.message) for w in caught]
+    assert any("frame 2" in m and "no mask" in m for m in messages), messages
+    assert any("frame 4" in m and "skipped for semantics" in m for m in messages), messages
+    assert res.metrics["frames"] == FRAMES and res.metrics["semantic_miou"] > 0.5
+
+
+def test_segmenting_beside_tracking_gives_the_same_targets(small_scene):  # noqa: F811
+    """prefetch (the GPU runs' worker thread) changes when frames are segmented, not the result."""
+    from stamics_warp.semantics.config import SemanticsConfig
+    from stamics_warp.semantics.map_semantics import MapSemantics
+
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    cfg = SemanticsConfig(segmenter="gt")
+    inline, worker = MapSemantics(cfg, torch.device("cpu")), MapSemantics(cfg, torch.device("cpu"), background=True)
+    for i in range(FRAMES):
+        frame = ds[i]
+        worker.prefetch(frame)
+        a = inline.observe(frame, frame.c2w)
+        b = worker.observe(frame, frame.c2w)
+        assert torch.equal(a.ids, b.ids)
+
+
+def test_evaluate_script_reproduces_the_semantic_metrics(semantic_run):
+    import scripts_evaluate as mod
+
+    before = json.loads((semantic_run.out_dir / "metrics.json").read_text())
+    assert mod.main([str(semantic_run.out_dir), "--device", "cpu", "--no-progress"]) == 0
+    after = json.loads((semantic_run.out_dir / "metrics.json").read_text())
+    for key in ("semantic_miou", "semantic_consistency", "semantic_agreement", "seg_l1", "frontend_miou"):
+        assert after[key] == pytest.approx(before[key], rel=1e-6), key
