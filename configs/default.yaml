@@ -17,3 +17,8 @@ tracking:
 mapping:
   iters: 20
   window: 10
+semantics:
+  # The semantic term every 4th mapping iteration: on this scene as good as every iteration
+  # (map mIoU 0.812 against 0.809 with rgbd masks, 0.988 against 0.984 with gt; 2-core CPU) for
+  # a quarter of its cost, which keeps the CPU demo within 5 minutes.
+  mapping_every: 4

@@ -45,7 +45,10 @@ def scene_args(scene: str, args) -> tuple[str, list[str]]:
     if scene == "default":
         return "default", []
     if scene == "seed4":
-        return "default", ["data.root=outputs/scenes/seed4", "data.scene_seed=4", "data.scene_frames=60"]
+        # the demo's config on a busier scene, with the semantic term at the shipped default (every
+        # 2nd iteration): at the demo's every 4th its map mIoU measured 0.790 against 0.802
+        return "default", ["data.root=outputs/scenes/seed4", "data.scene_seed=4", "data.scene_frames=60",
+                           "semantics.mapping_every=2"]
     if scene == "tum":
         return "tum", [f"data.root={args.data_tum}"]
     if scene == "replica":

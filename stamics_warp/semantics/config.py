@@ -113,7 +113,8 @@ class SemanticsConfig:
             targets are still replaced).
         mapping_every: the semantic term enters every this-many-th mapping iteration (the
             others render colour and depth only, which is cheaper); the consistency iterations
-            always carry it.
+            always carry it. 2 measured as good as 1 on the generated scenes (map mIoU 0.815 /
+            0.802 against 0.809 / 0.800) for half the semantic cost.
         silhouette_threshold: pixels the map covers less than this carry no semantic loss.
         tracking_weight: weight of a semantic L1 in tracking (0: off). When on, a second
             tracking stage refines the pose against the frame's per-frame labels once the
@@ -170,7 +171,7 @@ class SemanticsConfig:
     map_weight: float = 1.5
     consistency_weight: float = 2.0
     consistency_iters: int = 10
-    mapping_every: int = 1
+    mapping_every: int = 2
     silhouette_threshold: float = 0.99
     tracking_weight: float = 0.0
     map_association: bool = True
