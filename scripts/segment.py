@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stamics_warp.config import load_config  # noqa: E402
+from stamics_warp.config import ConfigError, load_config  # noqa: E402
 from stamics_warp.data import LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
 from stamics_warp.semantics.frontend import SemanticFrontEnd  # noqa: E402
@@ -55,22 +55,39 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--save-per-frame", action="store_true", help="also write the per-frame label maps")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     args = ap.parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, FileNotFoundError, ValueError) as exc:  # user errors: one line, exit code 2
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
+
+def run(args: argparse.Namespace) -> dict:
+    # every argument is checked before anything is written
     cfg = load_semantics_config(args.cfg, args.set)
+    if args.end is not None and args.end <= args.start:
+        raise ValueError(f"--start {args.start} --end {args.end}: the end must lie after the start")
+    if args.stride < 1 or args.strip_frames < 1 or args.strip_width < 8:
+        raise ValueError("--stride and --strip-frames must be >= 1, --strip-width >= 8")
     ds = open_dataset(args.kind, args.data, LoadOptions(start=args.start, end=args.end, stride=args.stride))
+    n = len(ds)
+    if args.strip_at:
+        try:
+            strip_at = {int(v) for v in args.strip_at.split(",") if v.strip()}
+        except ValueError:
+            raise ValueError(f"--strip-at {args.strip_at!r}: expected comma-separated frame positions") from None
+        if not strip_at or min(strip_at) < 0 or max(strip_at) >= n:
+            raise ValueError(f"--strip-at {args.strip_at!r}: positions must lie in 0..{n - 1}")
+    else:
+        strip_at = set(np.unique(np.linspace(0, n - 1, min(args.strip_frames, n)).round().astype(int)).tolist())
     out = args.out
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file")
     (out / "instances").mkdir(parents=True, exist_ok=True)
     if args.save_per_frame:
         (out / "instances_per_frame").mkdir(parents=True, exist_ok=True)
 
     fe = SemanticFrontEnd(cfg)
-    n = len(ds)
-    if args.strip_at:
-        strip_at = {int(v) for v in args.strip_at.split(",") if v.strip()}
-        if not strip_at or min(strip_at) < 0 or max(strip_at) >= n:
-            raise ValueError(f"--strip-at {args.strip_at!r}: positions must lie in 0..{n - 1}")
-    else:
-        strip_at = set(np.unique(np.linspace(0, n - 1, min(args.strip_frames, n)).round().astype(int)).tolist())
     strip_rgb: dict[int, np.ndarray] = {}
     gt_maps: dict[int, np.ndarray] = {}
     per_frame: dict[int, np.ndarray] = {}

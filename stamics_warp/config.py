@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -198,6 +200,20 @@ class MappingConfig:
     prune_radius_factor: float = 0.1
     scene_radius_divisor: float = 3.0
 
+    def __post_init__(self):
+        for name in ("iters", "first_frame_iters", "window"):
+            _check_at_least(name, getattr(self, name), 0)
+        for name in ("every", "keyframe_every", "overlap_samples"):
+            _check_at_least(name, getattr(self, name), 1)
+        for name in ("lr_means", "lr_colors", "lr_opacity", "lr_log_radii", "lr_features",  # 0 freezes a parameter
+                     "depth_weight", "color_weight", "silhouette_weight", "prune_opacity"):
+            _check_finite_nonnegative(name, getattr(self, name))
+        if not 0.0 <= self.ssim_weight <= 1.0:
+            raise ValueError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
+        for name in ("prune_radius_factor", "scene_radius_divisor"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
+
 
 @dataclass
 class DensifyConfig:
@@ -269,6 +285,12 @@ class OutputConfig:
     export_usd: bool = True
     export_ply: bool = True
 
+    def __post_init__(self):
+        _check_at_least("checkpoint_every", self.checkpoint_every, 1)
+        _check_at_least("eval_every", self.eval_every, 1)
+        _check_at_least("splatam_eval_every", self.splatam_eval_every, 0)
+        _check_at_least("image_frames", self.image_frames, 0)
+
 
 @dataclass
 class SLAMConfig:
@@ -285,6 +307,23 @@ class SLAMConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self):
+        if not DEVICE_PATTERN.fullmatch(str(self.device)):
+            raise ValueError(f"device must be cpu, cuda, cuda:<index> or auto, got {self.device!r}")
+
+
+DEVICE_PATTERN = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def _check_at_least(name: str, value: int, low: int) -> None:
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+
+
+def _check_finite_nonnegative(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value}")
 
 
 # ------------------------------------------------------------------------------------ loading
@@ -305,7 +344,9 @@ def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path
     if path in seen:
         raise ConfigError(f"{path}: circular 'extends' chain: {' -> '.join(str(s) for s in seen + (path,))}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) YAML file") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, dict):

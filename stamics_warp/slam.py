@@ -221,9 +221,19 @@ def run_slam(
         stop_after: stop (after checkpointing) once this many frames are processed, without the
             final evaluation; used to test resuming.
     """
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {max_frames}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} is a file")
     device = choose_device(cfg.device)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"output folder {out} is not writable ({exc.strerror})") from None
     ds = open_sequence(cfg, data_root, progress)
     K = ds.intrinsics
     n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)

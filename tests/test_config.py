@@ -97,3 +97,10 @@ def test_bad_render_settings_are_config_errors():
         load_config("default", ["render.tile_size=0"])
     with pytest.raises(ConfigError, match="screen_dilation"):
         load_config("default", ["render.screen_dilation=-0.1"])
+
+
+def test_binary_config_file_is_named(tmp_path):
+    path = tmp_path / "binary.yaml"
+    path.write_bytes(b"\xff\xfe\x00\x9c" * 8)
+    with pytest.raises(ConfigError, match="binary.yaml: not a text"):
+        load_config(str(path))

@@ -119,6 +119,30 @@ def test_segment_script_on_a_small_generated_scene(tmp_path):
     assert result["updated"]["consistency"] == metrics["updated"]["consistency"]
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--data", "MISSING"], "dataset folder not found"),
+    (["--data", "EMPTY"], "not a Replica"),
+    (["--strip-at", "999"], "positions must lie in 0..7"),
+    (["--strip-at", "a,b"], "comma-separated frame positions"),
+    (["--start", "5", "--end", "3"], "the end must lie after the start"),
+])
+def test_segment_script_user_errors_are_one_line_and_write_nothing(args, message, tmp_path, capsys):
+    from stamics_warp.data.generated import SceneSpec, generate_scene
+
+    scene = generate_scene(tmp_path / "scene", SceneSpec(seed=4, num_frames=8, width=48, height=36))
+    (tmp_path / "empty").mkdir()
+    args = [{"MISSING": str(tmp_path / "nope"), "EMPTY": str(tmp_path / "empty")}.get(a, a) for a in args]
+    if "--data" not in args:
+        args = ["--data", str(scene), *args]
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        _segment_main()(["--out", str(out), *args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("error: ") and "Traceback" not in err, err
+    assert not out.exists()
+
+
 @pytest.mark.slow
 def test_targets_on_the_default_generated_scene(tmp_path_factory):
     """Issue #6's targets: gt masks mIoU > 0.9 and consistency > 0.98; rgbd > 0.6 and > 0.9."""

@@ -134,6 +134,37 @@ def test_reconstruct_cli_reports_bad_config(capsys):
     assert "unknown key" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--frames", "0"], "--frames must be >= 1"),
+    (["--frames", "-3"], "--frames must be >= 1"),
+    (["--set", "mapping.every=0"], "mapping: every must be >= 1"),
+    (["--set", "output.checkpoint_every=0"], "checkpoint_every must be >= 1"),
+    (["--set", "mapping.iters=-5"], "iters must be >= 0"),
+    (["--set", "mapping.lr_means=.nan"], "lr_means must be a finite number"),
+    (["--device", "gpu"], "device must be cpu, cuda"),
+])
+def test_reconstruct_cli_refuses_simple_mistakes_before_any_work(args, message, tmp_path, capsys):
+    from scripts_reconstruct import main
+
+    out = tmp_path / "out"
+    assert main(["--cfg", "default", "--out", str(out), "--no-progress", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err  # one line, no traceback
+    assert not out.exists()  # checked before anything was written
+
+
+def test_reconstruct_cli_refuses_an_output_path_that_is_a_file(tmp_path, capsys):
+    from scripts_reconstruct import main
+
+    target = tmp_path / "taken"
+    target.write_text("not a folder")
+    assert main(["--cfg", "default", "--out", str(target), "--no-progress"]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert main(["--cfg", "default", "--out", str(target / "inside"), "--no-progress"]) == 2  # mkdir's OSError
+    assert "is not writable" in capsys.readouterr().err
+    assert target.read_text() == "not a folder"
+
+
 def test_evaluate_script_reproduces_metrics(full_run):
     import scripts_evaluate as mod
 

@@ -240,13 +240,13 @@ class MapSemantics:
             small, _ = working_frame(frame, self.cfg.frontend_width)
             self._segmenting = (frame.index, self._worker.submit(self._segment, small))
 
-    def _segment(self, small: Frame) -> tuple[torch.Tensor | None, list, ValueError | None]:
-        with warnings.catch_warnings(record=True) as caught:  # re-issued on the caller's thread
-            warnings.simplefilter("always")
-            try:
-                return self.frontend.segment(small), caught, None
-            except ValueError as exc:
-                return None, caught, exc
+    def _segment(self, small: Frame) -> tuple[torch.Tensor | None, ValueError | None]:
+        # No warnings.catch_warnings here: it swaps process-wide state and is unsafe off the main
+        # thread; the segmenter's own warnings are emitted from this thread as they come.
+        try:
+            return self.frontend.segment(small), None
+        except ValueError as exc:
+            return None, exc
 
     def observe(self, frame: Frame, c2w: np.ndarray, map_ids: torch.Tensor | None = None) -> SemanticTarget | None:
         """Label one frame (per-frame labels) and take in every window the graph closed.
@@ -267,10 +267,8 @@ class MapSemantics:
         masks = None
         try:
             if self._segmenting is not None and self._segmenting[0] == frame.index:
-                masks, caught, error = self._segmenting[1].result()
+                masks, error = self._segmenting[1].result()
                 self._segmenting = None
-                for w in caught:
-                    warnings.warn(w.message, w.category, stacklevel=2)
                 if error is not None:
                     raise error
             sem = self.frontend.process(small, c2w=c2w, map_ids=prior, masks=masks)
