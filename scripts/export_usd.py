@@ -48,7 +48,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--instance-names", help="JSON file {instance id: name} for the instance labels")
     p.add_argument("--no-splats", action="store_true", help="USD: skip the ParticleField3DGaussianSplat prim")
     p.add_argument("--no-instancers", action="store_true", help="USD: skip the PointInstancer hierarchy")
-    p.add_argument("--sh-rest", action="store_true", help="PLY: add zero f_rest_* fields (SH degree 3)")
+    p.add_argument("--no-sh-rest", dest="sh_rest", action="store_false",
+                   help="PLY: leave out the 45 zero f_rest_* fields (SH degree 3) that the 3DGS loader expects")
     p.add_argument("--check", action="store_true", help="USD: run the OpenUSD validators on the result")
     return p.parse_args(argv)
 

@@ -148,11 +148,13 @@ class GaussianMap:
 
     # ----------------------------------------------------------------- numpy / io
     def numpy(self) -> dict[str, np.ndarray]:
-        """Plain numpy arrays: means, radii, opacities, colors, features, instance_ids, class_ids."""
+        """Plain numpy arrays: means, radii, opacities, opacity_logits, colors, features,
+        instance_ids, class_ids."""
         return {
             "means": self.means.detach().cpu().numpy().astype(np.float32),
             "radii": self.radii.detach().cpu().numpy().astype(np.float32),
             "opacities": self.opacities.detach().cpu().numpy().astype(np.float32),
+            "opacity_logits": self.opacity_logits.detach().cpu().numpy().astype(np.float32),
             "colors": self.colors.detach().cpu().numpy().astype(np.float32),
             "features": self.features.detach().cpu().numpy().astype(np.float32),
             "instance_ids": self.instance_ids.cpu().numpy().astype(np.int64),

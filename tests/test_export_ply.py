@@ -42,8 +42,11 @@ def test_layout_is_standard_3dgs(tmp_path):
     assert f"element vertex {len(gmap)}" in header
     props = [line.split() for line in header if line.startswith("property")]
     names = [p[2] for p in props]
-    assert names[: len(STANDARD_FIELDS)] == STANDARD_FIELDS
-    assert names[len(STANDARD_FIELDS):] == ["instance_id", "class_id"] + [f"sem_{i}" for i in range(4)]
+    # the 45 f_rest_* that the original 3DGS loader (graphdeco-inria load_ply) asserts, by default
+    default_fields = STANDARD_FIELDS[:9] + [f"f_rest_{i}" for i in range(45)] + STANDARD_FIELDS[9:]
+    assert names[: len(default_fields)] == default_fields
+    assert len([n for n in names if n.startswith("f_rest_")]) == 3 * (3 + 1) ** 2 - 3
+    assert names[len(default_fields):] == ["instance_id", "class_id"] + [f"sem_{i}" for i in range(4)]
     assert all(p[1] == "float" for p in props if p[2] not in ("instance_id", "class_id"))
     # Decode the body independently of read_ply.
     blob = path.read_bytes()
@@ -58,6 +61,7 @@ def test_layout_is_standard_3dgs(tmp_path):
     for k in range(3):
         np.testing.assert_array_equal(v[f"scale_{k}"], gmap.log_radii.numpy())
     assert np.all(v["rot_0"] == 1) and np.all(v["rot_1"] == 0) and np.all(v["rot_3"] == 0) and np.all(v["nx"] == 0)
+    assert all(np.all(v[f"f_rest_{i}"] == 0) for i in range(45))
     np.testing.assert_array_equal(v["class_id"], a["class_ids"])
 
 
@@ -70,11 +74,11 @@ def test_round_trip_is_exact(tmp_path):
     assert back.class_names == gmap.class_names
 
 
-def test_options_sh_rest_and_no_semantics(tmp_path):
+def test_options_no_sh_rest_and_no_semantics(tmp_path):
     gmap = make_map(c=0)
-    path = export_ply(gmap, tmp_path / "rest.ply", PlyOptions(include_sh_rest=True, include_semantics=False))
+    path = export_ply(gmap, tmp_path / "rest.ply", PlyOptions(include_sh_rest=False, include_semantics=False))
     names = [line.split()[2] for line in header_of(path) if line.startswith("property")]
-    assert names == STANDARD_FIELDS[:9] + [f"f_rest_{i}" for i in range(45)] + STANDARD_FIELDS[9:]
+    assert names == STANDARD_FIELDS
     back = read_ply(path)
     assert back.num_features == 0 and torch.all(back.class_ids == -1)
     torch.testing.assert_close(back.means, gmap.means, rtol=0, atol=0)

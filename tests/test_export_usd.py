@@ -167,6 +167,32 @@ def test_splats_only_stage_reads_back_without_features(tmp_path):
     assert_maps_close(back, gmap, features=False)
 
 
+@pytest.mark.parametrize("instancers", [True, False])
+def test_saturated_opacity_and_out_of_range_colours_round_trip_exactly(tmp_path, instancers):
+    """Opacity logits far above what a float opacity in [0, 1] can hold (16.99 came back as 16.12
+    before) and colours outside [0, 1] (a map's colours are unconstrained) read back exactly;
+    what a viewer draws, displayColor, is clamped to [0, 1] on the instancers and the splats."""
+    gmap = make_map(n=50)
+    gmap.opacity_logits = torch.linspace(-20.0, 20.0, 50)
+    gmap.colors = torch.linspace(-0.3, 1.4, 150).reshape(50, 3)
+    path = export_usd(gmap, tmp_path / "sat.usdc", options=UsdLayoutOptions(include_instancers=instancers))
+    back = read_usd(path)
+    torch.testing.assert_close(back.opacity_logits, gmap.opacity_logits, rtol=0, atol=0)
+    torch.testing.assert_close(back.colors, gmap.colors, rtol=0, atol=1e-6 if not instancers else 0)
+    stage = Usd.Stage.Open(str(path))
+    splats = stage.GetPrimAtPath("/World/Gaussians/Splats")
+    prims = [splats] + ([p for p in Usd.PrimRange(stage.GetPrimAtPath("/World/Gaussians/Instancers"))
+                         if p.IsA(UsdGeom.PointInstancer)] if instancers else [])
+    for prim in prims:
+        api = UsdGeom.PrimvarsAPI(prim)
+        shown = np.array(api.GetPrimvar("displayColor").Get())
+        assert shown.min() >= 0.0 and shown.max() <= 1.0, prim.GetPath()
+        opacity = np.array(api.GetPrimvar("displayOpacity").Get())
+        assert opacity.min() >= 0.0 and opacity.max() <= 1.0
+    shown = np.array(UsdGeom.PrimvarsAPI(splats).GetPrimvar("displayColor").Get())
+    np.testing.assert_allclose(shown, gmap.colors.clamp(0, 1).numpy(), atol=1e-7)
+
+
 @pytest.mark.parametrize("mpu", [1.0, 0.01])
 def test_camera_projects_like_the_intrinsics(tmp_path, mpu):
     poses = make_poses(3)

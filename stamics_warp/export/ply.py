@@ -45,13 +45,14 @@ class PlyOptions:
     """What goes into the PLY besides the core 3DGS fields.
 
     Attributes:
-        include_sh_rest: also write 45 zero ``f_rest_*`` fields (SH degree 3). Only viewers
-            that insist on degree-3 files (the original SIBR viewer) need them; they make
-            the file about 3x larger.
+        include_sh_rest: also write 45 zero ``f_rest_*`` fields (SH degree 3), on by default:
+            the original 3DGS loader (graphdeco-inria ``load_ply``) asserts all 45, and the
+            viewers built on it refuse files without them. Off makes the file about 3x smaller
+            for viewers that read the SH degree from the header.
         include_semantics: write ``instance_id``, ``class_id`` and ``sem_*`` extra properties.
     """
 
-    include_sh_rest: bool = False
+    include_sh_rest: bool = True
     include_semantics: bool = True
 
 

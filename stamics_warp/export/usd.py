@@ -192,7 +192,7 @@ def _write_instancers(stage, parent_path, a: dict, sphere_sigma: float, class_na
     order = np.lexsort((a["instance_ids"], a["class_ids"]))  # class major, instance minor, stable
     cls, inst = a["class_ids"][order], a["instance_ids"][order]
     means, radii = a["means"][order], a["radii"][order]
-    colors, opac = a["colors"][order], a["opacities"][order]
+    colors, opac, logits = a["colors"][order], a["opacities"][order], a["opacity_logits"][order]
     feats = a["features"][order]
     c = feats.shape[1]
     class_taken = {UNLABELED_CLASS_PRIM}  # reserved names; _unique_prim_name adds the rest
@@ -240,9 +240,14 @@ def _write_instancers(stage, parent_path, a: dict, sphere_sigma: float, class_na
             pi.CreateProtoIndicesAttr(_vt_int(np.zeros(n, np.int32)))
             pi.CreateExtentAttr(_extent(means[s], shown))
             T = Sdf.ValueTypeNames
-            _primvar(prim, "displayColor", T.Color3fArray, _vt_vec3f(colors[s]))
+            # display* are what a viewer draws (colour clamped to [0, 1]); color and opacityLogit
+            # are the map's own values, which the reader takes back exactly (an opacity stored
+            # as a float in [0, 1] saturates: logits above ~9.7 all read back as 16.1)
+            _primvar(prim, "displayColor", T.Color3fArray, _vt_vec3f(np.clip(colors[s], 0.0, 1.0)))
             _primvar(prim, "displayOpacity", T.FloatArray, _vt_float(opac[s]))
+            _primvar(prim, "color", T.Color3fArray, _vt_vec3f(colors[s]))
             _primvar(prim, "opacity", T.FloatArray, _vt_float(opac[s]))
+            _primvar(prim, "opacityLogit", T.FloatArray, _vt_float(logits[s]))
             _primvar(prim, "radius", T.FloatArray, _vt_float(r))
             _primvar(prim, "classId", T.IntArray, _vt_int(cls[s]))
             _primvar(prim, "instanceId", T.IntArray, _vt_int(inst[s]))
@@ -268,6 +273,10 @@ def _write_splats(stage, path, a: dict) -> UsdVol.ParticleField3DGaussianSplat:
     splat.CreateRadianceSphericalHarmonicsCoefficientsAttr(_vt_vec3f((a["colors"] - 0.5) / SH_C0))
     splat.CreateExtentAttr(_extent(a["means"], sigma * np.float32(_SPLAT_SUPPORT_SIGMA)))
     prim = splat.GetPrim()
+    T = Sdf.ValueTypeNames
+    _primvar(prim, "displayColor", T.Color3fArray, _vt_vec3f(np.clip(a["colors"], 0.0, 1.0)))  # for viewers
+    _primvar(prim, "displayOpacity", T.FloatArray, _vt_float(a["opacities"]))
+    _primvar(prim, "opacityLogit", T.FloatArray, _vt_float(a["opacity_logits"]))
     _primvar(prim, "classId", Sdf.ValueTypeNames.IntArray, _vt_int(a["class_ids"]))
     _primvar(prim, "instanceId", Sdf.ValueTypeNames.IntArray, _vt_int(a["instance_ids"]))
     return splat
@@ -457,10 +466,35 @@ def _get(prim, name: str, path: Path, dtype=np.float32) -> np.ndarray:
     return np.array(value, dtype=dtype)
 
 
+def _get_first(prim, names: tuple[str, ...], path: Path, dtype=np.float32) -> np.ndarray:
+    """The first of ``names`` the prim has as a primvar (newer exports first)."""
+    from pxr import UsdGeom
+
+    api = UsdGeom.PrimvarsAPI(prim)
+    for name in names:
+        pv = api.GetPrimvar(name)
+        if pv and pv.Get() is not None:
+            return np.array(pv.Get(), dtype=dtype)
+    raise ValueError(f"{path}: {prim.GetPath()} lacks primvars:{names[0]}")
+
+
+def _opacity_logits(prim, path: Path, opacities: np.ndarray | None = None) -> np.ndarray:
+    """The exact logits where the export wrote them (primvars:opacityLogit), else the logit of
+    the stored opacity (older exports: saturated above ~9.7)."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("opacityLogit")
+    if pv and pv.Get() is not None:
+        return np.array(pv.Get(), np.float32)
+    opac = _get(prim, "opacity", path) if opacities is None else opacities
+    opac = np.clip(opac.astype(np.float64), 1e-7, 1 - 1e-7)
+    return np.log(opac / (1 - opac)).astype(np.float32)
+
+
 def _read_instancers(stage, instancers_prim, path: Path, n: int, c: int) -> dict[str, np.ndarray]:
     from pxr import Usd, UsdGeom
 
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("index", "means", "radii", "colors", "opac", "cls", "inst", "feat")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("index", "means", "radii", "colors", "logit", "cls", "inst", "feat")}
     for prim in Usd.PrimRange(instancers_prim):
         if not prim.IsA(UsdGeom.PointInstancer):
             continue
@@ -469,8 +503,8 @@ def _read_instancers(stage, instancers_prim, path: Path, n: int, c: int) -> dict
         parts["means"].append(np.array(pi.GetPositionsAttr().Get(), np.float32).reshape(m, 3))
         parts["index"].append(_get(prim, "gaussianIndex", path, np.int64))
         parts["radii"].append(_get(prim, "radius", path))
-        parts["colors"].append(_get(prim, "displayColor", path).reshape(m, 3))
-        parts["opac"].append(_get(prim, "opacity", path))
+        parts["colors"].append(_get_first(prim, ("color", "displayColor"), path).reshape(m, 3))
+        parts["logit"].append(_opacity_logits(prim, path))
         parts["cls"].append(_get(prim, "classId", path, np.int64))
         parts["inst"].append(_get(prim, "instanceId", path, np.int64))
         parts["feat"].append(_get(prim, "semanticEmbedding", path).reshape(m, c) if c else np.zeros((m, 0), np.float32))
@@ -499,7 +533,7 @@ def _read_splats(prim, path: Path, n: int) -> dict[str, np.ndarray]:
     return {
         "means": means, "radii": np.exp(np.log(scales).mean(axis=1)).astype(np.float32),
         "colors": sh * np.float32(SH_C0) + np.float32(0.5),
-        "opac": np.array(splat.GetOpacitiesAttr().Get(), np.float32),
+        "logit": _opacity_logits(prim, path, np.array(splat.GetOpacitiesAttr().Get(), np.float32)),
         "cls": _get(prim, "classId", path, np.int64), "inst": _get(prim, "instanceId", path, np.int64),
         "feat": np.zeros((n, 0), np.float32),
     }
@@ -563,11 +597,10 @@ def read_usd_scene(path: str | Path) -> UsdScene:
         return {int(i): str(s) for i, s in zip(ids or [], names or [])}
 
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
-    opac = np.clip(d["opac"].astype(np.float64), 1e-7, 1 - 1e-7)
     gmap = GaussianMap(
         means=torch.from_numpy((d["means"].astype(np.float64) * mpu).astype(np.float32)),
         log_radii=torch.from_numpy((np.log(np.maximum(d["radii"], 1e-30).astype(np.float64)) + np.log(mpu)).astype(np.float32)),
-        opacity_logits=torch.from_numpy(np.log(opac / (1 - opac)).astype(np.float32)),
+        opacity_logits=torch.from_numpy(np.ascontiguousarray(d["logit"], np.float32)),
         colors=torch.from_numpy(np.ascontiguousarray(d["colors"], np.float32)),
         features=torch.from_numpy(np.ascontiguousarray(d["feat"], np.float32)),
         instance_ids=torch.from_numpy(d["inst"]), class_ids=torch.from_numpy(d["cls"]),
