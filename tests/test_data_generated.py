@@ -239,3 +239,18 @@ def test_ensure_default_scene_and_open_dataset(tmp_path: Path) -> None:
     ensure_default_scene(path, smaller)  # a different spec regenerates and leaves no stale frames
     assert len(ReplicaDataset(path)) == 2
     assert DEFAULT_SCENE_SPEC.width * DEFAULT_SCENE_SPEC.height <= 320 * 240
+
+
+def test_generated_scene_is_never_written_into_a_users_data_folder(tmp_path: Path) -> None:
+    """`--cfg default --data SOME_TUM_FOLDER` used to write a generated scene into that folder."""
+    spec = SceneSpec(seed=1, num_frames=2, width=40, height=30)
+    user = tmp_path / "tum_like"
+    (user / "rgb").mkdir(parents=True)
+    (user / "rgb.txt").write_text("# color images\n")
+    before = sorted(p.relative_to(user) for p in user.rglob("*"))
+    for target in (user, user / "rgb.txt"):
+        with pytest.raises(ValueError, match="not a generated scene"):
+            ensure_default_scene(target, spec)
+    assert sorted(p.relative_to(user) for p in user.rglob("*")) == before  # nothing written
+    (tmp_path / "empty").mkdir()
+    assert (ensure_default_scene(tmp_path / "empty", spec) / "scene.json").is_file()  # empty: fine

@@ -364,11 +364,19 @@ def ensure_default_scene(path: str | Path, spec: SceneSpec | None = None, progre
         progress: show a tqdm bar while generating.
     Returns:
         ``path`` as a Path.
+    Raises:
+        ValueError: ``path`` is a file, or a folder that holds other files and is not a generated
+            scene (a user's data folder is never written into).
     """
     path = Path(path)
     spec = DEFAULT_SCENE_SPEC if spec is None else spec
     if _is_complete(path, spec):
         return path
+    if path.exists() and (not path.is_dir() or (any(path.iterdir()) and not (path / "scene.json").is_file())):
+        raise ValueError(f"{path}: not a generated scene (no scene.json) and not empty; the generated scene is "
+                         "written only into a missing or empty folder or over an earlier generated scene. For "
+                         "your own data pick its config (e.g. --cfg tum or --cfg replica), or give the generated "
+                         "scene another folder")
     return generate_scene(path, spec, progress=progress)
 
 
