@@ -195,3 +195,19 @@ def fused_mapping_l1(color: torch.Tensor, depth: torch.Tensor, silhouette: torch
                float(silhouette_floor))
     return _PixelL1.apply(color, depth, silhouette, rgb.float(), depth_obs.float(), num_valid,
                           (mapping_l1_forward, mapping_l1_backward), weights)
+
+
+def semantic_l1(features: torch.Tensor, silhouette: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor,
+                silhouette_threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The semantic L1 of a render: sum over pixels p with a target and silhouette above the
+    threshold of mean_c |S_pc - T_pc|, and the number of those pixels.
+
+    Args:
+        features: [H, W, C] rendered S; silhouette: [H, W] (its mask is taken detached).
+        target: [H, W, C] target codes; has_target: [H, W] bool.
+    Returns:
+        (0-dim sum, 0-dim count), both on the device (no host sync).
+    """
+    mask = (has_target & (silhouette.detach() > silhouette_threshold)).float()
+    per_pixel = (features - target).abs().mean(-1)
+    return (per_pixel * mask).sum(), mask.sum()

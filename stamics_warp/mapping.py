@@ -20,7 +20,7 @@ from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
-from stamics_warp.losses import fused_mapping_l1, fused_ssim
+from stamics_warp.losses import fused_mapping_l1, fused_ssim, semantic_l1
 from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
 
@@ -110,22 +110,6 @@ def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig
     if cfg.ssim_weight > 0:
         loss = loss + cfg.color_weight * cfg.ssim_weight * (1.0 - fused_ssim(out.color.clamp(0, 1), rgb))
     return loss
-
-
-def semantic_l1(features: torch.Tensor, silhouette: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor,
-                silhouette_threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """The semantic L1 of a render: sum over pixels p with a target and silhouette above the
-    threshold of mean_c |S_pc - T_pc|, and the number of those pixels.
-
-    Args:
-        features: [H, W, C] rendered S; silhouette: [H, W] (its mask is taken detached).
-        target: [H, W, C] target codes; has_target: [H, W] bool.
-    Returns:
-        (0-dim sum, 0-dim count), both on the device (no host sync).
-    """
-    mask = (has_target & (silhouette.detach() > silhouette_threshold)).float()
-    per_pixel = (features - target).abs().mean(-1)
-    return (per_pixel * mask).sum(), mask.sum()
 
 
 @dataclass

@@ -20,7 +20,7 @@ from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.render import RenderSettings, render_map
 from stamics_warp.semantics.codes import InstanceCodes
-from stamics_warp.semantics.map_semantics import RENDER_MIN_SILHOUETTE, read_targets
+from stamics_warp.semantics.map_semantics import decode_render, read_targets
 from stamics_warp.semantics.metrics import evaluate_sequence
 from stamics_warp.semantics.visualize import colourise, make_strip, save_strip
 
@@ -173,9 +173,7 @@ class SemanticAccumulator:
 
     def add(self, i: int, out, gt: np.ndarray | None, rgb: np.ndarray) -> np.ndarray:
         """Decode frame ``i``'s render (RenderOutput); returns its [H, W] instance ids."""
-        sil = out.silhouette
-        ids = self.codes.decode(out.features / sil.clamp_min(1e-3).unsqueeze(-1))
-        ids = torch.where(sil >= RENDER_MIN_SILHOUETTE, ids, torch.zeros_like(ids)).cpu().numpy().astype(np.int64)
+        ids = decode_render(self.codes, out.features, out.silhouette).cpu().numpy().astype(np.int64)
         self.rendered[i] = ids
         if gt is not None:
             self.gt[i] = gt

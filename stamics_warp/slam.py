@@ -285,7 +285,8 @@ def run_slam(
         """Map the frames of every window the graph closed whose labels it changed, with L_sc."""
         closed_ids, changed_ids = semantics.pop_closed()
         closed = [window.pop(j) for j in closed_ids if j in window]
-        changed = [kf for kf in closed if kf.index in set(changed_ids)]
+        changed_set = set(changed_ids)
+        changed = [kf for kf in closed if kf.index in changed_set]
         if changed and cfg.semantics.consistency and cfg.semantics.consistency_iters > 0:
             map_frames(state.gmap, changed, K, cfg.mapping, settings, gen,
                        iters=cfg.semantics.consistency_iters * len(changed), semantics=semantic_loss(), in_order=True,

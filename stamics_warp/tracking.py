@@ -25,7 +25,7 @@ from stamics_warp.config import TrackingConfig
 from stamics_warp.exposure import expose, identity_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
-from stamics_warp.losses import fused_tracking_loss
+from stamics_warp.losses import fused_tracking_loss, semantic_l1
 from stamics_warp.render import RenderSettings, render_map, run_with_budget
 
 
@@ -282,9 +282,11 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
                     e[0] = gain_from_ratio(out, rgb, mask.float(), e[1])
         loss = tracking_loss(out, rgb, depth, cfg, weights, e if cfg.exposure else None)
         if semantic is not None:
-            sil = out.silhouette.clamp_min(1e-3).unsqueeze(-1)
-            per_pixel = (out.features / sil - semantic.codes).abs().mean(-1)
-            loss = loss + semantic.weight * (per_pixel * (weights.sum(-1) > 0) * semantic.has_target).sum()
+            # the normalised S against the codes on the pixels tracking weighs (chosen at the
+            # initial pose, so no silhouette threshold of its own: -inf)
+            total, _ = semantic_l1(out.features / out.silhouette.clamp_min(1e-3).unsqueeze(-1), out.silhouette,
+                                   semantic.codes, semantic.has_target & (weights.sum(-1) > 0), float("-inf"))
+            loss = loss + semantic.weight * total
         losses.index_copy_(0, done, loss.detach().reshape(1))
         poses.index_copy_(0, done, w2c.detach().unsqueeze(0))
         exposures.index_copy_(0, done, e.detach().unsqueeze(0))

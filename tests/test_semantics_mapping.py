@@ -9,7 +9,8 @@ import torch
 from stamics_warp.config import MappingConfig
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
-from stamics_warp.mapping import SemanticLoss, map_frames, semantic_l1
+from stamics_warp.losses import semantic_l1
+from stamics_warp.mapping import SemanticLoss, map_frames
 from stamics_warp.render import render_map
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.config import SemanticsConfig

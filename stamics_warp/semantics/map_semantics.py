@@ -173,6 +173,22 @@ def read_targets(out_dir: str | Path, frames: list[int]) -> dict[int, np.ndarray
     return out
 
 
+def decode_render(codes: InstanceCodes, features: torch.Tensor, silhouette: torch.Tensor,
+                  min_silhouette: float = RENDER_MIN_SILHOUETTE) -> torch.Tensor:
+    """The map's instance render: each pixel's rendered S divided by its silhouette, decoded.
+
+    Args:
+        codes: the instances' codes.
+        features: [H, W, C] rendered S; silhouette: [H, W].
+        min_silhouette: pixels the map covers less than this show no id.
+    Returns:
+        [H, W] int64 ids on the render's device (0 = none).
+    """
+    sil = silhouette.detach()
+    ids = codes.decode(features.detach() / sil.clamp_min(1e-3).unsqueeze(-1))
+    return torch.where(sil >= min_silhouette, ids, torch.zeros_like(ids))
+
+
 class MapSemantics:
     """The SLAM loop's semantic state (see the module docstring).
 
@@ -225,13 +241,11 @@ class MapSemantics:
         Returns:
             [H, W] int64 ids on the render's device (0 = none).
         """
-        sil = silhouette.detach()
-        ids = self.codes.decode(features.detach() / sil.clamp_min(1e-3).unsqueeze(-1))
         if depth_render is None or depth_obs is None:
-            return torch.where(sil >= RENDER_MIN_SILHOUETTE, ids, torch.zeros_like(ids))
-        mean_depth = depth_render.detach() / sil.clamp_min(1e-3)
-        agree = (sil >= PRIOR_MIN_SILHOUETTE) & (depth_obs > 0) & \
-            ((mean_depth - depth_obs).abs() <= PRIOR_DEPTH_TOLERANCE * depth_obs)
+            return decode_render(self.codes, features, silhouette)
+        ids = decode_render(self.codes, features, silhouette, PRIOR_MIN_SILHOUETTE)
+        mean_depth = depth_render.detach() / silhouette.detach().clamp_min(1e-3)
+        agree = (depth_obs > 0) & ((mean_depth - depth_obs).abs() <= PRIOR_DEPTH_TOLERANCE * depth_obs)
         return torch.where(agree, ids, torch.zeros_like(ids))
 
     def prefetch(self, frame: Frame) -> None:
