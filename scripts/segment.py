@@ -9,6 +9,9 @@ Writes to DIR:
     metrics.json                    timings, and mIoU / consistency of both label sets where the data
                                     has ground-truth instances
     strip.png                       frames with their ids in stable colours (per-frame and updated rows)
+    names.json, names.png           instance names from ImageNet classification of their crops, and
+                                    the strip's frames with the names drawn (semantics.naming; needs the
+                                    efficientnet extra, skipped with a notice without it)
 """
 from __future__ import annotations
 
@@ -28,7 +31,9 @@ from stamics_warp.config import ConfigError, load_config  # noqa: E402
 from stamics_warp.data import LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
 from stamics_warp.semantics.frontend import SemanticFrontEnd  # noqa: E402
+from stamics_warp.semantics.map_semantics import resolve_alias  # noqa: E402
 from stamics_warp.semantics.metrics import evaluate_sequence  # noqa: E402
+from stamics_warp.semantics.naming import InstanceNamer, build_classifier  # noqa: E402
 from stamics_warp.semantics.visualize import make_strip, save_strip  # noqa: E402
 
 
@@ -88,6 +93,9 @@ def run(args: argparse.Namespace) -> dict:
         (out / "instances_per_frame").mkdir(parents=True, exist_ok=True)
 
     fe = SemanticFrontEnd(cfg)
+    fe.classifier = build_classifier(cfg, fe.encoder)
+    namer = InstanceNamer(cfg.naming) if fe.classifier is not None else None
+    aliases: dict[int, int] = {}
     strip_rgb: dict[int, np.ndarray] = {}
     gt_maps: dict[int, np.ndarray] = {}
     per_frame: dict[int, np.ndarray] = {}
@@ -97,13 +105,18 @@ def run(args: argparse.Namespace) -> dict:
         warnings.simplefilter("always")
 
         def take(results) -> None:
+            aliases.update(fe.pop_merges())
             for sem in results:
                 updated[sem.frame_index] = sem.instance_map
+                if namer is not None:
+                    namer.resolve(sem.frame_index, sem.instance_map)
                 cv2.imwrite(str(out / "instances" / f"instance{sem.frame_index:06d}.png"), sem.instance_map.astype(np.uint16))
 
         for pos in range(n):
             frame = ds[pos]
             sem = fe.process(frame)
+            if namer is not None and sem.class_probs is not None:
+                namer.add_views(frame.index, sem.masks, sem.class_probs)
             per_frame[frame.index] = sem.instance_map
             if args.save_per_frame:
                 cv2.imwrite(str(out / "instances_per_frame" / f"instance{frame.index:06d}.png"), sem.instance_map.astype(np.uint16))
@@ -136,6 +149,12 @@ def run(args: argparse.Namespace) -> dict:
             preds, gts = [maps[k] for k in order], [gt_maps[k] for k in order]
             result[name] = evaluate_sequence(preds, gts, min_pixels=min_px).to_dict()
             result[name + "_all_pixels"] = evaluate_sequence(preds, gts, min_pixels=1).to_dict()
+    names = namer.names(aliases) if namer is not None else {}
+    if namer is not None:
+        result["named_instances"] = sum(1 for n in names.values() if n.confidence >= cfg.naming.min_confidence)
+        table = {str(i): {"name": n.word, "confidence": round(n.confidence, 4), "views": n.views,
+                          "candidates": [[w, round(p, 4)] for w, p in n.top]} for i, n in sorted(names.items())}
+        (out / "names.json").write_text(json.dumps(table, indent=1))
     with open(out / "metrics.json", "w") as fh:
         json.dump(result, fh, indent=1, default=str)
 
@@ -144,6 +163,14 @@ def run(args: argparse.Namespace) -> dict:
     if len(gt_maps) == n:
         rows.append(("ground truth", [gt_maps[k] for k in cols]))
     save_strip(out / "strip.png", make_strip([strip_rgb[k] for k in cols], rows, cols, width=args.strip_width))
+    if names:
+        labels = {}
+        for i in {int(v) for k in cols for v in np.unique(updated[k]) if v}:
+            n = names.get(resolve_alias(i, aliases))
+            confident = n is not None and n.confidence >= cfg.naming.min_confidence
+            labels[i] = f"{n.word} {n.confidence:.2f}" if confident else f"instance_{i}"
+        save_strip(out / "names.png", make_strip([strip_rgb[k] for k in cols], [("S_updated, named", [updated[k] for k in cols])],
+                                                 cols, width=max(args.strip_width, 320), labels=labels))
     summary = {k: result[k] for k in ("frames", "seconds_per_frame", "instances")}
     for name in ("per_frame", "updated"):
         if name in result:

@@ -443,5 +443,7 @@ def check_step(w2c: torch.Tensor, prev: torch.Tensor, i: int, cfg: SLAMConfig, c
 
 
 def decode_map(gmap: GaussianMap, semantics: MapSemantics) -> None:
-    """Give every Gaussian the instance and class ids its channels decode to, and the class names."""
+    """Give every Gaussian the instance and class ids its channels decode to, and the class names;
+    write the run's instance table (semantics/instances.json)."""
     gmap.instance_ids, gmap.class_ids, gmap.class_names, gmap.instance_names = semantics.decode_gaussians(gmap.features)
+    semantics.write_instance_table(gmap.instance_ids)

@@ -169,3 +169,54 @@ def test_evaluate_script_reproduces_the_semantic_metrics(semantic_run):
     after = json.loads((semantic_run.out_dir / "metrics.json").read_text())
     for key in ("semantic_miou", "semantic_consistency", "semantic_agreement", "seg_l1", "frontend_miou"):
         assert after[key] == pytest.approx(before[key], rel=1e-6), key
+
+
+def test_instance_table_and_queries_on_the_finished_run(semantic_run, small_scene, capsys):  # noqa: F811
+    """semantics/instances.json names every instance; query.py finds one by name and by pixel."""
+    import scripts_query as query
+
+    out = semantic_run.out_dir
+    rows = json.loads((out / "semantics" / "instances.json").read_text())["instances"]
+    gmap = semantic_run.gmap
+    counts = {int(i): int((gmap.instance_ids == i).sum()) for i in gmap.instance_ids.unique().tolist() if i > 0}
+    assert {r["id"]: r["gaussians"] for r in rows if r["gaussians"]} == counts
+    named = [r for r in rows if r["source"] == "labels"]
+    assert named and all(r["name"] == f"{r['class']}_{r['id']}" and r["confidence"] == 1.0 for r in named)
+
+    # by name: the class of the instance with the most Gaussians
+    biggest = max(named, key=lambda r: r["gaussians"])
+    capsys.readouterr()
+    assert query.main([str(out), biggest["class"], "--out", str(out / "q1")]) == 0
+    printed = capsys.readouterr().out
+    assert biggest["name"] in printed
+    answer = json.loads((out / "q1" / "matches.json").read_text())
+    assert biggest["id"] in [m["id"] for m in answer["matches"]]
+    assert (out / "q1" / "render.png").is_file() and (out / "q1" / "matches.ply").is_file()
+    from stamics_warp.export.ply import read_ply
+
+    sub = read_ply(out / "q1" / "matches.ply")
+    wanted = {m["id"] for m in answer["matches"]}
+    assert len(sub) == sum(counts[i] for i in wanted) and set(sub.instance_ids.unique().tolist()) == wanted
+
+    # by pixel: the instance the map shows where frame 0's ground truth has its largest object
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    gt = ds[0].instance_ids
+    ids, n = np.unique(gt[gt > 0], return_counts=True)
+    target = int(ids[n.argmax()])
+    vs, us = np.nonzero(gt == target)
+    k = len(vs) // 2
+    assert query.main([str(out), "--pixel", "0", str(us[k]), str(vs[k]), "--out", str(out / "q2"), "--no-export"]) == 0
+    hit = json.loads((out / "q2" / "matches.json").read_text())["matches"][0]
+    row = {r["id"]: r for r in rows}[hit["id"]]
+    assert row["class"] == ds.labels.instance_classes[target]
+
+    # no match: says so and lists what the map knows; bad input: one line, exit 2
+    capsys.readouterr()
+    assert query.main([str(out), "zebra crossing", "--no-render", "--no-export"]) == 1
+    assert "no instance matches" in capsys.readouterr().out
+    assert query.main([str(out), "  "]) == 2
+    assert query.main([str(out), "--pixel", "0", "5000", "1"]) == 2
+    assert query.main([str(out), "--pixel", "99", "1", "1"]) == 2
+    assert query.main([str(out / "nope"), "ball"]) == 2
+    err = capsys.readouterr().err
+    assert "empty query" in err and "outside the" in err and "not found" in err

@@ -62,6 +62,10 @@ def build_encoder(cfg: SemanticsConfig) -> Encoder:
     """The encoder the config names; network backends are imported only when chosen."""
     if cfg.encoder == EncoderKind.HANDCRAFTED:
         return HandcraftedEncoder(cfg.handcrafted, use_pose=cfg.use_pose)
+    if cfg.encoder == EncoderKind.EFFICIENTNET:
+        from stamics_warp.semantics.backends.efficientnet import EfficientNetEncoder
+
+        return EfficientNetEncoder.from_config(cfg)
     from stamics_warp.semantics.backends.clip import ClipEncoder
 
     return ClipEncoder.from_config(cfg)

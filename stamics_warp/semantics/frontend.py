@@ -39,18 +39,22 @@ class SemanticFrontEnd:
         cfg: the semantics config.
         segmenter: overrides the segmenter the config names (any object with ``segment``).
         encoder: overrides the encoder the config names (any object with ``encode``).
+        classifier: classifies the masks of every ``naming.every``-th frame (``classify(frame,
+            masks) -> [M, K]`` probabilities, semantics.naming.build_classifier); None: no class
+            probabilities.
     """
 
     def __init__(self, cfg: SemanticsConfig | None = None, segmenter: Segmenter | None = None,
-                 encoder: Encoder | None = None) -> None:
+                 encoder: Encoder | None = None, classifier=None) -> None:
         self.cfg = cfg or SemanticsConfig()
         self.segmenter = segmenter if segmenter is not None else build_segmenter(self.cfg)
         self.encoder = encoder if encoder is not None else build_encoder(self.cfg)
+        self.classifier = classifier
         self.tracker = InstanceTracker(self.cfg)
         self._pending: dict[int, FrameSemantics] = {}
         self._index: dict[int, np.ndarray] = {}  # [H, W] winning mask per pixel of each pending frame
         self._ready: list[FrameSemantics] = []
-        self.timings: dict[str, float] = {"segment": 0.0, "encode": 0.0, "track": 0.0}
+        self.timings: dict[str, float] = {"segment": 0.0, "encode": 0.0, "track": 0.0}  # encode includes classify
         self.frames_seen = 0
 
     def segment(self, frame: Frame) -> torch.Tensor:
@@ -105,6 +109,9 @@ class SemanticFrontEnd:
             )
             masks, feats = masks[~bad], feats[~bad]
         feats = feats / feats.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        probs = None
+        if self.classifier is not None and self.frames_seen % self.cfg.naming.every == 0:
+            probs = self.classifier.classify(frame, masks).detach().cpu().float()
         index = mask_index_map(masks)
         prior = mask_overlaps(index, masks.shape[0], map_ids) if map_ids is not None and masks.shape[0] else None
         t2 = time.perf_counter()
@@ -122,6 +129,7 @@ class SemanticFrontEnd:
             instance_map=paint_from_index(index, labels),
             updated=False,
             scores=torch.full((labels.numel(),), torch.nan),
+            class_probs=probs,
         )
         self._pending[frame.index] = sem
         self._index[frame.index] = index

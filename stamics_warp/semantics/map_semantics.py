@@ -25,6 +25,7 @@ import os
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import cv2
@@ -36,10 +37,13 @@ from stamics_warp.data.labels import SceneLabels
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.config import SemanticsConfig
 from stamics_warp.semantics.frontend import SemanticFrontEnd
+from stamics_warp.semantics.naming import InstanceName, InstanceNamer, build_classifier
 
 #: Folder of the output where every frame's final target is written.
 TARGETS_DIR = "semantics"
 ALIASES_NAME = "aliases.json"
+#: The run's instance table (names, confidences, candidate words, Gaussian counts), in TARGETS_DIR.
+INSTANCES_NAME = "instances.json"
 #: Depth agreement (relative) a pixel of the map's render needs to vote in the association prior.
 PRIOR_DEPTH_TOLERANCE = 0.05
 #: Silhouette a pixel of the map's render needs to vote in the association prior.
@@ -67,6 +71,14 @@ class SemanticTarget:
     updated: bool = False
 
 
+class NameSource(str, Enum):
+    """Where an instance's class name comes from."""
+
+    LABELS = "labels"  # the data's ground truth (labels.json), through the instance it covers
+    IMAGENET = "imagenet"  # the classifier's aggregated word (semantics.naming)
+    NONE = "none"  # nothing: instance_<id>
+
+
 @dataclass
 class InstanceClass:
     """What an instance is called.
@@ -74,12 +86,16 @@ class InstanceClass:
     Attributes:
         class_id: the run's class id (the labels table's where it names the instance).
         class_name: its name (``instance_<id>`` where nothing names it).
-        source: "labels" (named through the data's ground truth) or "none".
+        source: where the name comes from (NameSource).
+        confidence: the name's aggregated probability (1 for LABELS, 0 for NONE).
+        name: what the classifier made of it (also where the labels or the threshold won), or None.
     """
 
     class_id: int
     class_name: str
-    source: str
+    source: NameSource
+    confidence: float = 0.0
+    name: InstanceName | None = None
 
 
 def encode_id_image(ids: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -107,6 +123,11 @@ def write_png_atomic(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(tmp), image):
         raise OSError(f"could not write {path}")
     os.replace(tmp, path)
+
+
+def instance_name(i: int, named: InstanceClass | None) -> str:
+    """An instance's label: ``<class>_<id>`` where something names its class, else ``instance_<id>``."""
+    return f"{named.class_name}_{i}" if named is not None and named.source != NameSource.NONE else f"instance_{i}"
 
 
 def resolve_alias(i: int, aliases: dict[int, int]) -> int:
@@ -209,6 +230,9 @@ class MapSemantics:
         self.cfg = cfg
         self.device = torch.device(device)
         self.frontend = frontend if frontend is not None else SemanticFrontEnd(cfg)
+        if self.frontend.classifier is None:
+            self.frontend.classifier = build_classifier(cfg, self.frontend.encoder)
+        self.namer = InstanceNamer(cfg.naming) if self.frontend.classifier is not None else None
         self.codes = InstanceCodes(cfg.channels, min_dot=cfg.decode_min_dot)
         self.labels = labels
         self.targets: dict[int, SemanticTarget] = {}
@@ -292,6 +316,8 @@ class MapSemantics:
             target = None
         else:
             self.codes.add(sem.labels.tolist())
+            if self.namer is not None and sem.class_probs is not None:
+                self.namer.add_views(frame.index, sem.masks, sem.class_probs)
             ids = upsample_ids(sem.instance_map, s, full_shape)
             target = SemanticTarget(torch.from_numpy(ids).to(self.device).long(), updated=False)
             self.targets[frame.index] = target
@@ -338,6 +364,8 @@ class MapSemantics:
             gt = self._gt.pop(i, None)
             if gt is not None:
                 self._vote(final, gt)
+            if self.namer is not None:
+                self.namer.resolve(i, sem.instance_map)
         if merges and self.folder is not None:
             tmp = self.folder / f".{ALIASES_NAME}.tmp"
             tmp.write_text(json.dumps({str(k): v for k, v in sorted(self.aliases.items())}))
@@ -447,20 +475,63 @@ class MapSemantics:
             votes[resolve_alias(p, self.aliases)][g] += n
         table = self.labels
         next_class = 1 + max(table.class_names, default=0) if table is not None else 1
+        word_class: dict[str, int] = {n: c for c, n in table.class_names.items()} if table is not None else {}
+        guesses = self.namer.names(self.aliases) if self.namer is not None else {}
+        min_conf = self.cfg.naming.min_confidence
         out: dict[int, InstanceClass] = {}
         for i in live:
             named = None
+            guess = guesses.get(i)
             v = votes.get(i)
             if v and table is not None:
                 total = sum(v.values())
                 g, n = max(v.items(), key=lambda kv: kv[1])
                 if g != 0 and n > NAME_MAJORITY * total and g in table.instance_classes:
-                    named = InstanceClass(int(table.instance_class_ids[g]), table.instance_classes[g], "labels")
+                    named = InstanceClass(int(table.instance_class_ids[g]), table.instance_classes[g], NameSource.LABELS, 1.0, guess)
+            if named is None and guess is not None and guess.confidence >= min_conf:
+                if guess.word not in word_class:  # one class id per word, shared by its instances
+                    word_class[guess.word] = next_class
+                    next_class += 1
+                named = InstanceClass(word_class[guess.word], guess.word, NameSource.IMAGENET, guess.confidence, guess)
             if named is None:
-                named = InstanceClass(next_class, f"instance_{i}", "none")
+                named = InstanceClass(next_class, f"instance_{i}", NameSource.NONE, 0.0, guess)
                 next_class += 1
             out[i] = named
         return out
+
+    def instance_table(self, instance_ids: torch.Tensor | None = None) -> list[dict]:
+        """Every live instance as a JSON-ready row (the run's ``semantics/instances.json``).
+
+        Args:
+            instance_ids: [N] each Gaussian's decoded instance (-1: none), for the Gaussian counts.
+        Returns:
+            rows sorted by id: id, name (``<class>_<id>``), class, class_id, source, confidence,
+            views (classified mask views), candidates ([word, probability] x 5), gaussians.
+        """
+        counts: dict[int, int] = {}
+        if instance_ids is not None and instance_ids.numel():
+            vals, n = torch.unique(instance_ids[instance_ids > 0].cpu(), return_counts=True)
+            counts = dict(zip(vals.tolist(), n.tolist()))
+        rows = []
+        for i, c in sorted(self.instance_classes().items()):
+            rows.append({
+                "id": int(i), "name": instance_name(i, c), "class": c.class_name, "class_id": int(c.class_id),
+                "source": c.source.value, "confidence": round(float(c.confidence), 4),
+                "views": int(c.name.views) if c.name is not None else 0,
+                "candidates": [[w, round(p, 4)] for w, p in c.name.top] if c.name is not None else [],
+                "gaussians": int(counts.get(int(i), 0)),
+            })
+        return rows
+
+    def write_instance_table(self, instance_ids: torch.Tensor | None = None) -> Path | None:
+        """Write ``semantics/instances.json`` (atomically); returns its path (None without an output folder)."""
+        if self.folder is None:
+            return None
+        path = self.folder / INSTANCES_NAME
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps({"version": 1, "instances": self.instance_table(instance_ids)}, indent=1))
+        os.replace(tmp, path)
+        return path
 
     def decode_gaussians(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[int, str], dict[int, str]]:
         """Instance and class ids of Gaussians from their own channels.
@@ -484,10 +555,7 @@ class MapSemantics:
             cls[known] = dense.to(ids.device)[ids[known]]
         present = set(cls[cls >= 0].unique().tolist())
         names = {c.class_id: c.class_name for c in classes.values() if c.class_id in present}
-        instances = {}
-        for i in inst[inst > 0].unique().tolist():
-            c = classes.get(int(i))
-            instances[int(i)] = f"{c.class_name}_{i}" if c is not None and c.source == "labels" else f"instance_{i}"
+        instances = {int(i): instance_name(int(i), classes.get(int(i))) for i in inst[inst > 0].unique().tolist()}
         return inst, cls, names, instances
 
     def _vote(self, pred: np.ndarray, gt: np.ndarray) -> None:
@@ -517,6 +585,7 @@ class MapSemantics:
             "votes": torch.tensor([[p, g, n] for (p, g), n in self._votes.items()], dtype=torch.int64).reshape(-1, 3),
             "gt_pending": [{"frame": i, "ids": encode_id_image(g)} for i, g in self._gt.items()],
             "shape": list(self._shape) if self._shape is not None else None,
+            "namer": self.namer.state_dict() if self.namer is not None else None,
         }
 
     def load_state_dict(self, state: dict, source: str = "checkpoint") -> None:
@@ -533,3 +602,5 @@ class MapSemantics:
         self._votes = {(int(p), int(g)): int(n) for p, g, n in state["votes"].tolist()}
         self._gt = {int(d["frame"]): decode_id_image(d["ids"], source) for d in state["gt_pending"]}
         self._shape = tuple(state["shape"]) if state["shape"] is not None else None
+        if self.namer is not None and state.get("namer") is not None:
+            self.namer.load_state_dict(state["namer"])

@@ -21,6 +21,8 @@ class FrameSemantics:
             are the per-frame labels; with True the consistency-graph labels S_updated.
         updated: whether ``labels`` went through the window's consistency update.
         scores: [M] float32 consistency scores (NaN: no neighbour or not yet updated).
+        class_probs: [M, K] ImageNet class probabilities of the masks' crops, on the frames the
+            front end classifies (semantics.naming), else None.
     """
 
     frame_index: int
@@ -30,6 +32,7 @@ class FrameSemantics:
     instance_map: np.ndarray
     updated: bool = False
     scores: torch.Tensor | None = None
+    class_probs: torch.Tensor | None = None
 
 
 def validate_masks(masks: torch.Tensor | np.ndarray, height: int, width: int, frame_index: int, min_area: int = 1) -> torch.Tensor:

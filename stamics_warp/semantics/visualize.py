@@ -28,7 +28,7 @@ def id_colour(ids: np.ndarray) -> np.ndarray:
 
 
 def colourise(instance_map: np.ndarray, rgb: np.ndarray | None = None, alpha: float = 1.0,
-              label_ids: bool = True) -> np.ndarray:
+              label_ids: bool = True, labels: dict[int, str] | None = None) -> np.ndarray:
     """An instance map in stable colours, optionally blended over the image, ids written on.
 
     Args:
@@ -36,6 +36,7 @@ def colourise(instance_map: np.ndarray, rgb: np.ndarray | None = None, alpha: fl
         rgb: [H, W, 3] float in [0, 1] or uint8 to blend under, or None.
         alpha: weight of the id colours where blended.
         label_ids: write each id at its region's most interior pixel.
+        labels: the text written for an id instead of the id (instance names).
     Returns:
         [H, W, 3] uint8 RGB.
     """
@@ -55,7 +56,7 @@ def colourise(instance_map: np.ndarray, rgb: np.ndarray | None = None, alpha: fl
                 continue
             dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]  # borders count as outside
             y, x = np.unravel_index(int(np.argmax(dist)), dist.shape)
-            text = str(int(i))
+            text = labels.get(int(i), str(int(i))) if labels is not None else str(int(i))
             (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
             org = (int(np.clip(x - tw // 2, 0, w - tw)), int(np.clip(y + th // 2, th, h - 1)))
             cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
@@ -64,7 +65,8 @@ def colourise(instance_map: np.ndarray, rgb: np.ndarray | None = None, alpha: fl
 
 
 def make_strip(images: Sequence[np.ndarray], rows: Sequence[tuple[str, Sequence[np.ndarray]]],
-               frame_indices: Sequence[int] | None = None, width: int = 240) -> np.ndarray:
+               frame_indices: Sequence[int] | None = None, width: int = 240,
+               labels: dict[int, str] | None = None) -> np.ndarray:
     """Compose the strip picture.
 
     Args:
@@ -72,6 +74,7 @@ def make_strip(images: Sequence[np.ndarray], rows: Sequence[tuple[str, Sequence[
         rows: (title, per-column [H, W] instance maps) rows drawn under the images.
         frame_indices: labels of the columns.
         width: width of one tile in pixels.
+        labels: text written on each id's region instead of the id (instance names).
     Returns:
         [H_total, W_total, 3] uint8 RGB.
     """
@@ -91,8 +94,10 @@ def make_strip(images: Sequence[np.ndarray], rows: Sequence[tuple[str, Sequence[
             if r == 0:
                 tile = (np.clip(img, 0, 1) * 255).astype(np.uint8)
             else:
-                tile = colourise(np.asarray(rows[r - 1][1][c]), img, alpha=0.75)
-            tile = cv2.resize(tile, (width, height), interpolation=cv2.INTER_NEAREST if r else cv2.INTER_AREA)
+                ids = cv2.resize(np.asarray(rows[r - 1][1][c]).astype(np.int32), (width, height), interpolation=cv2.INTER_NEAREST)
+                under = cv2.resize(np.clip(img, 0, 1).astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+                tile = colourise(ids, under, alpha=0.75, labels=labels)  # labelled at the tile's size: legible
+            tile = cv2.resize(tile, (width, height), interpolation=cv2.INTER_AREA)
             tiles.append(np.pad(tile, ((0, 2), (0, 2), (0, 0)), constant_values=255))
         band = np.full((gutter, (width + 2) * len(images), 3), 255, np.uint8)
         label = title if r or frame_indices is None else "image"

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from stamics_warp.data.frame import Frame
 from stamics_warp.semantics.backends import require, require_file
+from stamics_warp.semantics.backends.crops import masked_square_crops
 from stamics_warp.semantics.config import EncoderKind, SemanticsConfig
 
 _OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -103,27 +103,7 @@ class ClipEncoder:
         Returns:
             [M, 3, S, S] float32 normalised model inputs.
         """
-        img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float()  # [3, H, W]
-        h, w = img.shape[1:]
-        out = []
-        for m in masks:
-            ys, xs = torch.nonzero(m, as_tuple=True)
-            y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
-            side = max(y1 - y0, x1 - x0)
-            pad = int(round(self.crop_padding * side))
-            side += 2 * pad
-            cy, cx = (y0 + y1) // 2, (x0 + x1) // 2
-            top, left = cy - side // 2, cx - side // 2
-            canvas = self.mean.expand(3, side, side).clone()
-            sy0, sx0 = max(top, 0), max(left, 0)
-            sy1, sx1 = min(top + side, h), min(left + side, w)
-            region = img[:, sy0:sy1, sx0:sx1]
-            keep = m[sy0:sy1, sx0:sx1]
-            patch = torch.where(keep[None], region, self.mean.expand_as(region))
-            canvas[:, sy0 - top:sy1 - top, sx0 - left:sx1 - left] = patch
-            out.append(F.interpolate(canvas[None], size=(self.size, self.size), mode="bilinear",
-                                     align_corners=False, antialias=True)[0])
-        x = torch.stack(out)
+        x = masked_square_crops(frame.rgb, masks, self.size, self.mean.view(3), self.crop_padding)
         return (x - self.mean) / self.std
 
     @torch.no_grad()
