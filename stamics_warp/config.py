@@ -41,8 +41,21 @@ class DataConfig:
         crop_edge: pixels removed on every side after resizing.
         tum_camera: fr1 / fr2 / fr3 intrinsics for TUM (null: inferred from the folder name).
         tum_max_dt: largest RGB/depth/ground-truth timestamp gap accepted (seconds).
-        undistort: remove the published lens distortion (TUM fr1/fr2) from colour and depth.
+        intrinsics: [fx, fy, cx, cy] in pixels of the images as stored (before ``resize``), for
+            any layout; null = the layout's (its camera file, or published values). Given, it
+            takes precedence, and the layout's camera file becomes optional.
+        depth_scale: stored depth units per metre (null: the layout's).
+        distortion: [k1, k2, p1, p2, k3] (OpenCV's radial-tangential model); null = the layout's,
+            which counts only with the layout's own intrinsics (TUM's published fr1/fr2 values).
+        undistort: remove the lens distortion from colour and depth (into the same pinhole K);
+            an error where none is known.
+        depth_min, depth_max: depth outside [depth_min, depth_max] metres is treated as no
+            measurement by tracking, mapping and densification alike (it is removed as frames
+            are read); depth_max null = no limit.
         scene_frames, scene_width, scene_height, scene_seed, scene_noise: the generated scene.
+
+    A run writes the camera it assumed (intrinsics, depth_scale, distortion as resolved) into its
+    config.yaml.
     """
 
     kind: DatasetKind = DatasetKind.GENERATED
@@ -54,12 +67,29 @@ class DataConfig:
     crop_edge: int = 0
     tum_camera: str | None = None
     tum_max_dt: float = 0.08
+    intrinsics: list[float] | None = None
+    depth_scale: float | None = None
+    distortion: list[float] | None = None
     undistort: bool = False
+    depth_min: float = 0.0
+    depth_max: float | None = None
     scene_frames: int = 40
     scene_width: int = 320
     scene_height: int = 240
     scene_seed: int = 0
     scene_noise: bool = False
+
+    def __post_init__(self):
+        from stamics_warp.data.base import (  # noqa: PLC0415  (config stays import-light)
+            check_depth_window, check_distortion_values, check_finite_positive, check_intrinsics_values)
+
+        if self.intrinsics is not None:
+            check_intrinsics_values(self.intrinsics, "intrinsics")
+        if self.depth_scale is not None:
+            check_finite_positive(self.depth_scale, "depth_scale")
+        if self.distortion is not None:
+            check_distortion_values(self.distortion, "distortion")
+        check_depth_window(self.depth_min, self.depth_max)
 
 
 @dataclass

@@ -56,20 +56,34 @@ def open_sequence(cfg: SLAMConfig, data_root: str | Path | None = None, progress
     d = cfg.data
     root = Path(data_root) if data_root is not None else Path(d.root)
     options = LoadOptions(start=d.start, end=d.end, stride=d.stride,
-                          resize=tuple(d.resize) if d.resize else None, crop_edge=d.crop_edge)
-    kwargs: dict = {}
+                          resize=tuple(d.resize) if d.resize else None, crop_edge=d.crop_edge,
+                          depth_min=d.depth_min, depth_max=d.depth_max)
+    # the camera, for every layout; what is given takes precedence over the layout's files
+    kwargs: dict = dict(intrinsics=d.intrinsics, depth_scale=d.depth_scale, distortion=d.distortion,
+                        undistort=d.undistort)
     if d.kind is DatasetKind.GENERATED:
         from stamics_warp.data.generated import NoiseSpec, SceneSpec
 
         noise = NoiseSpec(enabled=d.scene_noise)
-        kwargs = dict(spec=SceneSpec(seed=d.scene_seed, num_frames=d.scene_frames, width=d.scene_width,
+        kwargs.update(spec=SceneSpec(seed=d.scene_seed, num_frames=d.scene_frames, width=d.scene_width,
                                      height=d.scene_height, noise=noise), progress=progress)
     elif d.kind is DatasetKind.TUM:
-        kwargs = dict(camera=d.tum_camera, max_dt=d.tum_max_dt, undistort=d.undistort)
+        kwargs.update(camera=d.tum_camera, max_dt=d.tum_max_dt)
     ds = open_dataset(d.kind, root, options, **kwargs)
     if len(ds) == 0:
         raise ValueError(f"{root}: the sequence has no frames after slicing (start={d.start}, end={d.end}, stride={d.stride})")
     return ds
+
+
+def with_assumed_camera(cfg: SLAMConfig, ds: RGBDDataset) -> SLAMConfig:
+    """``cfg`` with the camera the dataset resolved written out (data.intrinsics, depth_scale,
+    distortion), so that the run's config.yaml says which camera it assumed and reopens the
+    sequence with that same camera."""
+    i = ds.native_intrinsics
+    distortion = None if ds.distortion is None else [float(v) for v in ds.distortion]
+    data = replace(cfg.data, intrinsics=[float(i.fx), float(i.fy), float(i.cx), float(i.cy)],
+                   depth_scale=float(ds.depth_scale), distortion=distortion)
+    return replace(cfg, data=data)
 
 
 def warm_up(cfg: SLAMConfig, device: torch.device) -> float:
@@ -235,6 +249,7 @@ def run_slam(
     except OSError as exc:
         raise ValueError(f"output folder {out} is not writable ({exc.strerror})") from None
     ds = open_sequence(cfg, data_root, progress)
+    cfg = with_assumed_camera(cfg, ds)  # config.yaml and the checkpoint say which camera the run assumed
     K = ds.intrinsics
     n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)
     settings = replace(cfg.render.settings(), feature_geometry_grad=cfg.semantics.geometry_grad)

@@ -207,3 +207,83 @@ def test_bad_labels_and_cam_params(tmp_path: Path) -> None:
     (root / "labels.json").write_text('{"classes": {}, "instances": {"1": {"class": "floor"}}}')
     with _raises(ValueError, str(root / "labels.json")):
         SceneLabels.load(root / "labels.json")
+
+
+# ----------------------------------------------------------------------------- issue 19: silent wrong results
+def test_truncated_jpeg_is_refused(tmp_path: Path) -> None:
+    """libjpeg only prints "Premature end of JPEG file" and OpenCV returns a half-grey image."""
+    root = _replica(tmp_path / "rep")
+    victim = root / "results" / "frame000001.jpg"
+    ds = ReplicaDataset(root)
+    good = ds[1].rgb
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) * 2 // 3])
+    assert cv2.imread(str(victim)) is not None  # what made it silent
+    ds[0]
+    with _raises(ValueError, str(victim), "truncated JPEG"):
+        ds[1]
+    victim.write_bytes(data + b"\x00" * 16)  # padding after the end-of-image marker is harmless
+    assert np.array_equal(ds[1].rgb, good)
+
+
+def test_saturated_or_empty_depth_frame_is_refused(tmp_path: Path) -> None:
+    root = _replica(tmp_path / "rep")
+    saturated = root / "results" / "depth000001.png"
+    cv2.imwrite(str(saturated), np.full((H, W), 65535, np.uint16))  # would read as 10 m everywhere
+    empty = root / "results" / "depth000002.png"
+    cv2.imwrite(str(empty), np.zeros((H, W), np.uint16))
+    ds = ReplicaDataset(root)
+    with _raises(ValueError, str(saturated), "every pixel is 65535", "saturated"):
+        ds[1]
+    with _raises(ValueError, str(empty), "frame 2 has no valid depth pixel"):
+        ds[2]
+    partly = np.full((H, W), 13107, np.uint16)
+    partly[0] = 65535  # some saturated pixels are depth values like any other here (Replica states no invalid value)
+    cv2.imwrite(str(saturated), partly)
+    assert ds[1].depth.max() == pytest.approx(65535 / 6553.5)
+
+
+def test_tum_groundtruth_without_poses_warns(tmp_path: Path) -> None:
+    root = _tum(tmp_path / "tum_fr1")
+    gt = root / "groundtruth.txt"
+    gt.write_text("# ground truth trajectory\n# file: 'x.bag'\n# timestamp tx ty tz qx qy qz qw\n")
+    with pytest.warns(UserWarning, match=re.escape(str(gt)) + ".*no poses.*ATE cannot be computed"):
+        ds = TUMDataset(root)
+    assert len(ds) == 4 and ds.gt_c2w() is None
+
+
+def test_pose_off_rigid_fails_when_loading_with_the_writers_tolerance(tmp_path: Path) -> None:
+    """A traj.txt pose 1.0003 off rigid used to load and fail only in write_tum after the run."""
+    from stamics_warp.eval.trajectory import ROTATION_TOLERANCE, write_tum
+
+    root = _replica(tmp_path / "rep")
+    poses = _poses(3)
+    poses[1, :3, :3] *= 1.0003
+    write_traj_txt(root / "traj.txt", poses)
+    with _raises(ValueError, str(root / "traj.txt"), "line 2", "not rigid", f"tolerance {ROTATION_TOLERANCE:g}"):
+        ReplicaDataset(root)
+    with pytest.raises(ValueError, match="not a rotation"):
+        write_tum(tmp_path / "t.txt", np.arange(3.0), poses)
+    # one bound for both: just inside it, the reader and the writer accept; just outside, both refuse
+    for scale, ok in ((1 + 0.3 * ROTATION_TOLERANCE, True), (1 + 0.5 * ROTATION_TOLERANCE, False)):
+        poses = _poses(3)
+        poses[2, :3, :3] *= scale  # |det - 1| ~ 3 (scale - 1) decides
+        write_traj_txt(root / "traj.txt", poses)
+        if ok:
+            ReplicaDataset(root)
+            write_tum(tmp_path / "t.txt", np.arange(3.0), poses)
+        else:
+            with _raises(ValueError, str(root / "traj.txt"), "line 3", "not rigid"):
+                ReplicaDataset(root)
+            with pytest.raises(ValueError, match="not a rotation"):
+                write_tum(tmp_path / "t.txt", np.arange(3.0), poses)
+    poses = _poses(3)
+    poses[0, 3, 3] = 2.0
+    write_traj_txt(root / "traj.txt", poses)
+    with _raises(ValueError, str(root / "traj.txt"), "line 1", "last row"):
+        ReplicaDataset(root)
+    poses = _poses(3)
+    poses[1, 0, 3] = np.nan
+    write_traj_txt(root / "traj.txt", poses)
+    with _raises(ValueError, str(root / "traj.txt"), "line 2", "non-finite"):
+        ReplicaDataset(root)

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from stamics_warp.camera import Intrinsics
-from stamics_warp.data.base import LoadOptions, RawFrame, RGBDDataset, check_finite_positive, read_color, read_depth, read_uint16
+from stamics_warp.data.base import IntrinsicsArg, LoadOptions, RawFrame, RGBDDataset, check_finite_positive, read_color, \
+    read_depth, read_uint16
 from stamics_warp.data.labels import SceneLabels
 from stamics_warp.data.trajectory import read_traj_txt
 
@@ -71,9 +73,11 @@ class ReplicaDataset(RGBDDataset):
 
     Args:
         root: the scene folder (holding results/ and traj.txt).
-        options: slicing and resizing.
-        intrinsics: camera intrinsics; None reads cam_params.json (scene folder, then its parent).
+        options: slicing, resizing and the depth window.
+        intrinsics: [fx, fy, cx, cy] or an :class:`Intrinsics`; None reads cam_params.json (scene
+            folder, then its parent), which is optional when intrinsics are given.
         depth_scale: depth units per metre; None takes cam_params.json's "scale", else 6553.5.
+        distortion, undistort: see :class:`RGBDDataset` (Replica renders are pinhole: none).
         fps: frame rate used for timestamps (Replica has none).
     """
 
@@ -81,11 +85,14 @@ class ReplicaDataset(RGBDDataset):
         self,
         root: str | Path,
         options: LoadOptions | None = None,
-        intrinsics: Intrinsics | None = None,
+        intrinsics: IntrinsicsArg = None,
         depth_scale: float | None = None,
         fps: float = 30.0,
+        distortion: Sequence[float] | None = None,
+        undistort: bool = False,
     ) -> None:
-        super().__init__(root, options)
+        super().__init__(root, options, intrinsics=intrinsics, depth_scale=depth_scale, distortion=distortion,
+                         undistort=undistort)
         self.fps = check_finite_positive(fps, "fps")
         results = self.root / "results"
         if not results.is_dir():
@@ -106,18 +113,14 @@ class ReplicaDataset(RGBDDataset):
             if fid not in depth:
                 raise FileNotFoundError(f"ReplicaDataset: depth image {results / f'depth{fid:06d}.png'} not found for {colour[fid]}")
 
-        scale_from_file = None
-        if intrinsics is None:
-            candidates = [self.root / CAM_PARAMS_NAME, self.root.parent / CAM_PARAMS_NAME]
-            found = next((c for c in candidates if c.is_file()), None)
-            if found is None:
-                raise FileNotFoundError(
-                    f"ReplicaDataset: no intrinsics given and no {CAM_PARAMS_NAME} at {candidates[0]} or {candidates[1]}"
-                )
-            intrinsics, scale_from_file = read_cam_params(found)
-        if depth_scale is None:
-            depth_scale = scale_from_file if scale_from_file is not None else REPLICA_DEPTH_SCALE
-        self.depth_scale = check_finite_positive(depth_scale, "depth_scale")
+        candidates = [self.root / CAM_PARAMS_NAME, self.root.parent / CAM_PARAMS_NAME]
+        found = next((c for c in candidates if c.is_file()), None)
+        layout, scale_from_file = read_cam_params(found) if found is not None else (None, None)
+        first = colour[self._frame_ids[0]] if self._frame_ids else None
+        native = self._set_camera(layout, scale_from_file if scale_from_file is not None else REPLICA_DEPTH_SCALE,
+                                  (0.0,) * 5,  # renders of a pinhole camera
+                                  str(found) if found is not None else f"{CAM_PARAMS_NAME} at {candidates[0]} or {candidates[1]}",
+                                  size_from=first)
 
         traj_path = self.root / "traj.txt"
         self._poses: np.ndarray | None = None
@@ -138,7 +141,7 @@ class ReplicaDataset(RGBDDataset):
                     raise FileNotFoundError(
                         f"ReplicaDataset: {labels_path} present but {results / f'instance{fid:06d}.png'} not found"
                     )
-        self._setup(len(self._frame_ids), intrinsics)
+        self._setup(len(self._frame_ids), native)
 
     @property
     def has_instances(self) -> bool:

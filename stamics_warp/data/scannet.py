@@ -14,37 +14,19 @@ z forward).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from stamics_warp.camera import Intrinsics, validate_pose
-from stamics_warp.data.base import LoadOptions, RawFrame, RGBDDataset, check_finite_positive, read_color, read_depth, read_uint16
+from stamics_warp.camera import Intrinsics
+from stamics_warp.data.base import IntrinsicsArg, LoadOptions, RawFrame, RGBDDataset, check_finite_positive, check_pose, \
+    image_size, read_color, read_depth, read_matrix_file
+
+__all__ = ["SCANNET_DEPTH_SCALE", "ScanNetDataset", "read_matrix_file"]
 
 SCANNET_DEPTH_SCALE = 1000.0
-
-
-def read_matrix_file(path: Path, allow_nonfinite: bool = False) -> np.ndarray:
-    """Read a whitespace-separated 4x4 (or 3x3) matrix text file. Returns: [R, C] float64."""
-    if not path.is_file():
-        raise FileNotFoundError(f"matrix file not found: {path}")
-    rows = []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            rows.append([float(v) for v in line.split()])
-        except ValueError:
-            raise ValueError(f"{path} line {line_no}: not a number in {line.strip()!r}") from None
-        if len(rows[-1]) != len(rows[0]):
-            raise ValueError(f"{path} line {line_no}: expected {len(rows[0])} numbers, got {len(rows[-1])}")
-    m = np.array(rows, dtype=np.float64)
-    if m.shape not in ((4, 4), (3, 3)):
-        raise ValueError(f"{path}: expected a 4x4 or 3x3 matrix, got shape {m.shape}")
-    if not allow_nonfinite and not np.all(np.isfinite(m)):
-        raise ValueError(f"{path}: non-finite values")
-    return m
 
 
 class ScanNetDataset(RGBDDataset):
@@ -52,22 +34,28 @@ class ScanNetDataset(RGBDDataset):
 
     Args:
         root: the scene folder (color/, depth/, pose/, intrinsic/).
-        options: slicing and resizing.
-        depth_scale: depth units per metre (1000).
+        options: slicing, resizing and the depth window.
+        depth_scale: depth units per metre (None: 1000).
         fps: frame rate used for timestamps (the export has none; ScanNet records at 30 Hz).
+        intrinsics: [fx, fy, cx, cy] of the depth images; None reads intrinsic_depth.txt
+            (optional when given).
+        distortion, undistort: see :class:`RGBDDataset` (the export states no distortion).
     """
 
     def __init__(
         self,
         root: str | Path,
         options: LoadOptions | None = None,
-        depth_scale: float = SCANNET_DEPTH_SCALE,
+        depth_scale: float | None = None,
         fps: float = 30.0,
+        intrinsics: IntrinsicsArg = None,
+        distortion: Sequence[float] | None = None,
+        undistort: bool = False,
     ) -> None:
-        super().__init__(root, options)
-        self.depth_scale = check_finite_positive(depth_scale, "depth_scale")
+        super().__init__(root, options, intrinsics=intrinsics, depth_scale=depth_scale, distortion=distortion,
+                         undistort=undistort)
         self.fps = check_finite_positive(fps, "fps")
-        for sub in ("color", "depth", "pose", "intrinsic"):
+        for sub in ("color", "depth", "pose"):
             if not (self.root / sub).is_dir():
                 raise FileNotFoundError(f"ScanNetDataset: folder {self.root / sub} not found")
         ids = sorted(int(p.stem) for p in (self.root / "color").glob("*.jpg") if p.stem.isdigit())
@@ -84,8 +72,7 @@ class ScanNetDataset(RGBDDataset):
             if not np.all(np.isfinite(pose)):
                 skipped.append(n)
                 continue
-            validate_pose(pose, name=str(pose_path))
-            self._poses[n] = pose
+            self._poses[n] = check_pose(pose, str(pose_path))
             kept.append(n)
         if skipped:
             warnings.warn(
@@ -95,15 +82,19 @@ class ScanNetDataset(RGBDDataset):
             )
         self.skipped_frames = skipped
         self._ids = kept
-        k_path = self.root / "intrinsic" / "intrinsic_depth.txt"
-        K = read_matrix_file(k_path)
         if not kept:
             raise ValueError(f"ScanNetDataset: no frames with a finite pose in {self.root}")
-        probe = read_uint16(self.root / "depth" / f"{kept[0]}.png", "depth")  # the export states no image size
-        try:
-            native = Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], probe.shape[1], probe.shape[0])
-        except ValueError as exc:
-            raise ValueError(f"{k_path}: {exc}") from None
+        k_path = self.root / "intrinsic" / "intrinsic_depth.txt"
+        probe = self.root / "depth" / f"{kept[0]}.png"  # the export states no image size
+        layout = None
+        if k_path.is_file() or not self.intrinsics_given:
+            K = read_matrix_file(k_path)
+            width, height = image_size(probe, "depth")
+            try:
+                layout = Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+            except ValueError as exc:
+                raise ValueError(f"{k_path}: {exc}") from None
+        native = self._set_camera(layout, SCANNET_DEPTH_SCALE, None, str(k_path), size_from=probe)
         self._setup(len(kept), native)
 
     def _read(self, position: int) -> RawFrame:

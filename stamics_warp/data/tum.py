@@ -8,21 +8,25 @@ axes: x right, y down, z forward) in the motion-capture world frame.
 Association: each RGB frame is paired with its nearest depth frame (one-to-one, greedily by
 time gap, as TUM's associate.py does) and with the nearest ground-truth pose; frames without a
 partner within ``max_dt`` seconds are dropped, with a warning saying how many.
+
+A recording of another camera in this layout gets its camera from ``intrinsics=`` (and
+``depth_scale=``, ``distortion=``): the fr1/fr2/fr3 tables are then not consulted.
 """
 from __future__ import annotations
 
 import re
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from stamics_warp.camera import Intrinsics, quat_to_rotmat
-from stamics_warp.data.base import LoadOptions, RawFrame, RGBDDataset, check_finite_positive, read_color, read_depth
+from stamics_warp.data.base import IntrinsicsArg, LoadOptions, RawFrame, RGBDDataset, check_finite_positive, read_color, \
+    read_depth
 
 TUM_DEPTH_SCALE = 5000.0
 TUM_WIDTH, TUM_HEIGHT = 640, 480
@@ -104,7 +108,10 @@ def read_file_list(path: Path) -> list[TimedEntry]:
 
 
 def read_groundtruth(path: Path) -> list[TimedEntry]:
-    """Read groundtruth.txt: "timestamp tx ty tz qx qy qz qw" -> entries holding c2w [4, 4]."""
+    """Read groundtruth.txt: "timestamp tx ty tz qx qy qz qw" -> entries holding c2w [4, 4].
+
+    A file with no pose line warns (naming it) and gives an empty list.
+    """
     if not path.is_file():
         raise FileNotFoundError(f"TUM ground-truth file not found: {path}")
     stamps, rows, lines = [], [], []
@@ -128,6 +135,8 @@ def read_groundtruth(path: Path) -> list[TimedEntry]:
         rows.append(values[1:])
         lines.append(line_no)
     if not rows:
+        warnings.warn(f"{path} holds no poses (only comments or blank lines): no ground truth, so the run's ATE "
+                      "cannot be computed", stacklevel=2)
         return []
     arr = np.array(rows, dtype=np.float64)
     quat_wxyz = torch.from_numpy(arr[:, [6, 3, 4, 5]])  # file order is qx qy qz qw
@@ -183,15 +192,20 @@ class TUMDataset(RGBDDataset):
 
     Args:
         root: the sequence folder (rgb.txt, depth.txt, groundtruth.txt, rgb/, depth/).
-        options: slicing and resizing.
+        options: slicing, resizing and the depth window.
         camera: "fr1", "fr2" or "fr3"; None infers it from the folder name ("freiburg1",
-            "fr1", ...) or the rgb.txt header.
+            "fr1", ...) or the rgb.txt header. Not needed when ``intrinsics`` are given.
         max_dt: largest RGB-depth and RGB-ground-truth time gap accepted (seconds).
-        undistort: remove the published lens distortion (fr1, fr2) from the frames.
+        undistort: remove the lens distortion (the published one of fr1, fr2, or ``distortion``)
+            from the frames.
         undistort_depth: with ``undistort``, also resample the depth with the same map: TUM
             depth is registered to the (distorted) colour image, so this keeps them aligned.
         require_groundtruth: drop RGB frames without a ground-truth pose within ``max_dt``
             (when groundtruth.txt exists).
+        intrinsics: [fx, fy, cx, cy] of another camera (the image size is read from the first
+            colour image); None = the published ones of ``camera``.
+        depth_scale: stored depth units per metre (None: 5000).
+        distortion: [k1, k2, p1, p2, k3]; None = the published one, with the published intrinsics only.
     """
 
     depth_scale = TUM_DEPTH_SCALE
@@ -205,16 +219,19 @@ class TUMDataset(RGBDDataset):
         undistort: bool = False,
         undistort_depth: bool = True,
         require_groundtruth: bool = True,
+        intrinsics: IntrinsicsArg = None,
+        depth_scale: float | None = None,
+        distortion: Sequence[float] | None = None,
     ) -> None:
-        super().__init__(root, options)
+        super().__init__(root, options, intrinsics=intrinsics, depth_scale=depth_scale, distortion=distortion,
+                         undistort=undistort, undistort_depth=undistort_depth)
         self.max_dt = check_finite_positive(max_dt, "max_dt")
         if camera is None:
             camera = infer_tum_camera(self.root)
-            if camera is None:
-                raise ValueError(f"TUMDataset: cannot tell the camera (fr1/fr2/fr3) from {self.root}; pass camera=")
-        self.camera = TUMCamera(camera)
-        self.undistort = undistort
-        self.undistort_depth = undistort_depth
+            if camera is None and not self.intrinsics_given:
+                raise ValueError(f"TUMDataset: cannot tell the camera (fr1/fr2/fr3) from {self.root}; pass camera= "
+                                 "(data.tum_camera) or the intrinsics (data.intrinsics)")
+        self.camera = None if camera is None else TUMCamera(camera)
 
         rgb = read_file_list(self.root / "rgb.txt")
         depth = read_file_list(self.root / "depth.txt")
@@ -238,21 +255,15 @@ class TUMDataset(RGBDDataset):
         self._rgb = [rgb[i] for i in kept]
         self._depth = [depth[d_idx[i]] for i in kept]
         self._gt = None if g_idx is None else [gt[g_idx[i]].value if g_idx[i] >= 0 else None for i in kept]
-        self._maps: tuple[np.ndarray, np.ndarray] | None = None
-        self._setup(len(self._rgb), tum_intrinsics(self.camera))
-
-    @property
-    def distortion(self) -> np.ndarray:
-        """OpenCV distortion coefficients (k1, k2, p1, p2, k3) of the camera. Returns: [5]."""
-        return np.array(TUM_DISTORTION[self.camera])
-
-    def _undistort_maps(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._maps is None:
-            i = self.native_intrinsics
-            K = i.matrix()
-            # the undistorted image keeps the same K, so the published intrinsics stay valid
-            self._maps = cv2.initUndistortRectifyMap(K, self.distortion, None, K, (i.width, i.height), cv2.CV_32FC1)
-        return self._maps
+        use_table = self.camera is not None and not self.intrinsics_given
+        native = self._set_camera(
+            tum_intrinsics(self.camera) if use_table else None, TUM_DEPTH_SCALE,
+            TUM_DISTORTION[self.camera] if self.camera is not None else None,  # with given intrinsics: not used
+            f"the published {self.camera.value} calibration" if self.camera is not None else "the TUM layout",
+            # a recording of another camera may have another size: its first colour image says
+            size_from=self.root / self._rgb[0].value if self._rgb else None,
+        )
+        self._setup(len(self._rgb), native)
 
     def _read(self, position: int) -> RawFrame:
         r, d = self._rgb[position], self._depth[position]
@@ -261,15 +272,7 @@ class TUMDataset(RGBDDataset):
             raise FileNotFoundError(f"colour image {rgb_path} (listed in {self.root / 'rgb.txt'} line {r.line_no}) not found")
         if not depth_path.is_file():
             raise FileNotFoundError(f"depth image {depth_path} (listed in {self.root / 'depth.txt'} line {d.line_no}) not found")
-        rgb, depth = read_color(rgb_path), read_depth(depth_path, self.depth_scale)
-        if self.undistort and np.any(self.distortion != 0):
-            if rgb.shape[:2] != depth.shape or depth.shape != (self.native_intrinsics.height, self.native_intrinsics.width):
-                return RawFrame(rgb, depth, rgb_path, depth_path)  # the base class reports the size mismatch
-            mx, my = self._undistort_maps()
-            rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            if self.undistort_depth:
-                depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return RawFrame(rgb, depth, rgb_path, depth_path)
+        return RawFrame(read_color(rgb_path), read_depth(depth_path, self.depth_scale), rgb_path, depth_path)
 
     def _pose(self, position: int) -> np.ndarray | None:
         return None if self._gt is None else self._gt[position]

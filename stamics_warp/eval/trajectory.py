@@ -28,7 +28,9 @@ import numpy as np
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-#: Tolerance on |R^T R - I| (max abs entry) and |det R - 1| when writing poses to a TUM file.
+#: Tolerance on |R^T R - I| (max abs entry) and |det R - 1| of a pose: the one bound of the
+#: trajectory writer (``write_tum``) and of every dataset's pose reader (``stamics_warp.data``),
+#: so a ground-truth pose that loads is one the run can write out at its end.
 ROTATION_TOLERANCE = 1e-4
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
@@ -54,6 +56,19 @@ def _check_points(arr: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} must have shape [T, 3], got {list(arr.shape)}")
     if arr.shape[0] < 1:
         raise ValueError(f"{name} must hold at least one point, got {list(arr.shape)}")
+
+
+def rotation_errors(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far each pose's rotation block is from a rotation.
+
+    Args:
+        c2w: [T, 4, 4] float64 poses.
+    Returns:
+        ([T] max abs entry of R^T R - I, [T] |det R - 1|), to compare with ``ROTATION_TOLERANCE``.
+    """
+    rot = c2w[:, :3, :3]
+    ortho_err = np.abs(np.einsum("tji,tjk->tik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    return ortho_err, np.abs(np.linalg.det(rot) - 1.0)
 
 
 def _check_poses(arr: np.ndarray, name: str) -> None:
@@ -277,17 +292,16 @@ def write_tum(path: PathLike, timestamps: Any, c2w: Any) -> None:
     _check_poses(poses, "c2w")
     if ts.ndim != 1 or ts.shape[0] != poses.shape[0]:
         raise ValueError(f"timestamps must have shape [{poses.shape[0]}] to match c2w, got {list(ts.shape)}")
-    rot = poses[:, :3, :3]
-    ortho_err = np.abs(np.einsum("tji,tjk->tik", rot, rot) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(rot)
-    bad = np.flatnonzero((ortho_err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE))
+    ortho_err, det_err = rotation_errors(poses)
+    bad = np.flatnonzero((ortho_err > ROTATION_TOLERANCE) | (det_err > ROTATION_TOLERANCE))
     if bad.size:
         k = int(bad[0])
+        det = np.linalg.det(poses[k, :3, :3])
         raise ValueError(
-            f"c2w[{k}] rotation block is not a rotation (|R^T R - I| = {ortho_err[k]:.3g}, det = {det[k]:.6g}); "
+            f"c2w[{k}] rotation block is not a rotation (|R^T R - I| = {ortho_err[k]:.3g}, det = {det:.6g}); "
             f"{bad.size} frame(s) affected"
         )
-    quats = rotmat_to_quat_xyzw(rot)
+    quats = rotmat_to_quat_xyzw(poses[:, :3, :3])
     lines = [TUM_HEADER]
     for k in range(poses.shape[0]):
         values = [ts[k], *poses[k, :3, 3], *quats[k]]
