@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stamics_warp.config import ConfigError, load_config  # noqa: E402
-from stamics_warp.data import LoadOptions, open_dataset  # noqa: E402
+from stamics_warp.data import DatasetKind, LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
 from stamics_warp.semantics.frontend import SemanticFrontEnd  # noqa: E402
 from stamics_warp.semantics.metrics import evaluate_sequence  # noqa: E402
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--cfg", default=None, help="project config (path or bare name in configs/) whose semantics section is used")
     ap.add_argument("--data", type=Path, required=True, help="sequence folder")
     ap.add_argument("--out", type=Path, required=True, help="output folder")
-    ap.add_argument("--kind", default=None, help="replica | tum | scannet | generated (default: detected)")
+    ap.add_argument("--kind", default=None, help=f"{' | '.join(k.value for k in DatasetKind)} (default: detected)")
     ap.add_argument("--start", type=int, default=0)
     ap.add_argument("--end", type=int, default=None)
     ap.add_argument("--stride", type=int, default=1)

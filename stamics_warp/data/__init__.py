@@ -24,6 +24,9 @@ class DatasetKind(str, Enum):
     TUM = "tum"
     SCANNET = "scannet"
     GENERATED = "generated"
+    SEVEN_SCENES = "7scenes"
+    SEMANTIC_NERF = "semantic_nerf"  # Replica with semantic labels, as Semantic-NeRF renders it
+    FOLDER = "folder"  # a user's recording: color/, depth/, camera.yaml
 
 
 def detect_kind(root: str | Path) -> DatasetKind:
@@ -33,6 +36,9 @@ def detect_kind(root: str | Path) -> DatasetKind:
         FileNotFoundError: the folder does not exist.
         ValueError: no known layout.
     """
+    from stamics_warp.data.semantic_nerf import is_semantic_nerf
+    from stamics_warp.data.sevenscenes import is_seven_scenes
+
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset folder not found: {root}")
@@ -44,7 +50,15 @@ def detect_kind(root: str | Path) -> DatasetKind:
         return DatasetKind.TUM
     if (root / "color").is_dir() and (root / "pose").is_dir():
         return DatasetKind.SCANNET
-    raise ValueError(f"{root}: not a Replica (results/), TUM (rgb.txt), ScanNet (color/, pose/) or generated scene folder")
+    if is_semantic_nerf(root):
+        return DatasetKind.SEMANTIC_NERF
+    if is_seven_scenes(root):
+        return DatasetKind.SEVEN_SCENES
+    if (root / "color").is_dir() and (root / "depth").is_dir():
+        return DatasetKind.FOLDER
+    raise ValueError(f"{root}: not a Replica (results/), TUM (rgb.txt), ScanNet (color/, pose/), Semantic-NeRF "
+                     "(rgb/, depth/, traj_w_c.txt), 7-Scenes (frame-N.color.png), plain folder (color/, depth/) or "
+                     "generated scene folder")
 
 
 def open_dataset(kind: DatasetKind | str | None, root: str | Path, options: LoadOptions | None = None,
@@ -56,8 +70,10 @@ def open_dataset(kind: DatasetKind | str | None, root: str | Path, options: Load
         root: the sequence folder. For GENERATED, a missing or incomplete folder is generated
             first (``spec=`` a :class:`~stamics_warp.data.generated.SceneSpec`, default the
             project's default scene).
-        options: slicing and resizing.
-        **kwargs: passed to the loader (e.g. ``camera=``/``undistort=`` for TUM).
+        options: slicing, resizing and the depth window.
+        **kwargs: passed to the loader: every loader takes ``intrinsics=``, ``depth_scale=``,
+            ``distortion=`` and ``undistort=`` (:class:`RGBDDataset`); TUM also ``camera=``,
+            ``max_dt=``.
     Returns:
         The dataset.
     """
@@ -74,6 +90,18 @@ def open_dataset(kind: DatasetKind | str | None, root: str | Path, options: Load
         from stamics_warp.data.scannet import ScanNetDataset
 
         return ScanNetDataset(root, options, **kwargs)
+    if kind is DatasetKind.SEVEN_SCENES:
+        from stamics_warp.data.sevenscenes import SevenScenesDataset
+
+        return SevenScenesDataset(root, options, **kwargs)
+    if kind is DatasetKind.SEMANTIC_NERF:
+        from stamics_warp.data.semantic_nerf import SemanticNeRFDataset
+
+        return SemanticNeRFDataset(root, options, **kwargs)
+    if kind is DatasetKind.FOLDER:
+        from stamics_warp.data.folder import FolderDataset
+
+        return FolderDataset(root, options, **kwargs)
     from stamics_warp.data.generated import ensure_default_scene
     from stamics_warp.data.replica import ReplicaDataset
 
