@@ -233,3 +233,17 @@ def test_unreadable_depth_and_missing_folders(tmp_path: Path, scene) -> None:
     (tmp_path / "empty").mkdir()
     with _raises(FileNotFoundError, str(tmp_path / "empty" / "color")):
         FolderDataset(tmp_path / "empty")
+
+
+def test_reconstruct_cli_reports_a_bad_recording_in_one_line(tmp_path: Path, scene, capsys) -> None:
+    from scripts_reconstruct import main
+
+    root = _write(scene, tmp_path / "rec", camera="none")
+    out = tmp_path / "out"
+    assert main(["--cfg", "folder", "--data", str(root), "--out", str(out), "--no-progress", "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert str(root / "camera.yaml") in err and "data.intrinsics" in err and err.count("\n") == 1, err
+    assert main(["--cfg", "folder", "--data", str(root), "--out", str(out), "--no-progress",
+                 "--set", "data.intrinsics=[100, 100, 63.5]"]) == 2
+    err = capsys.readouterr().err
+    assert "data: intrinsics must be [fx, fy, cx, cy]" in err and err.count("\n") == 1, err
