@@ -62,11 +62,12 @@ def _clip_encoder(run, checkpoint: str | None):
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from stamics_warp.semantics.query import (
-        best_view, clip_query, highlight, load_run, pixel_query, render_instances, text_query,
-    )
+    # a text query reads the instance table only (no torch: it answers in a fraction of a second);
+    # the map is loaded for what needs it: pixels, CLIP, the render and the export
+    from stamics_warp.semantics.query import load_instance_table, load_run, pixel_query, text_query
 
     t0 = time.perf_counter()
+    run = None
     try:
         if args.top < 1:
             raise ValueError(f"--top must be >= 1, got {args.top}")
@@ -74,13 +75,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("give a text query, --pixel FRAME U V, or --list")
         if args.query is not None and not args.query.strip():
             raise ValueError("empty query: give a word such as 'keyboard', or --pixel FRAME U V")
-        run = load_run(args.run)
+        instances = load_instance_table(args.run)
         if args.list:
-            for r in sorted(run.instances.values(), key=lambda r: -r.gaussians):
+            for r in sorted(instances.values(), key=lambda r: -r.gaussians):
                 cands = ", ".join(f"{w} {p:.2f}" for w, p in r.candidates[:3])
                 print(f"{r.id:5d}  {r.name:28s} {r.source:8s} conf {r.confidence:.2f}  {r.gaussians:8,d} Gaussians  [{cands}]")
             return 0
         if args.pixel is not None:
+            run = load_run(args.run, instances)
             frame, u, v = args.pixel
             m = pixel_query(run, frame, u, v, args.device)
             matches = [m] if m is not None else []
@@ -89,30 +91,39 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"no instance at pixel ({u}, {v}) of frame {frame}: the map shows nothing labelled there")
                 return 1
         elif args.clip:
+            from stamics_warp.semantics.query import clip_query
+
+            run = load_run(args.run, instances)
             matches = clip_query(run, args.query, _clip_encoder(run, args.clip_checkpoint))
             label = args.query
         else:
-            matches = text_query(run.instances, args.query, min_score=args.min_score)
+            matches = text_query(instances, args.query, min_score=args.min_score)
             label = args.query
     except (OSError, ValueError, ImportError) as exc:
         print(f"query: error: {exc}", file=sys.stderr)
         return 2
     t_answer = time.perf_counter() - t0
     if not matches:
-        print(f"no instance matches {args.query!r}. The map knows: {', '.join(run.known_names()) or 'no named instance'}")
+        known = sorted({r.class_name for r in instances.values()})
+        print(f"no instance matches {args.query!r}. The map knows: {', '.join(known) or 'no named instance'}")
         return 1
     matches = matches[: args.top]
     print(f"{'rank':>4}  {'instance':28s} {'score':>6} {'Gaussians':>10}  why")
     for k, m in enumerate(matches, 1):
         print(f"{k:4d}  {m.instance.name:28s} {m.score:6.2f} {m.instance.gaussians:10,d}  {m.reason}")
 
-    out = args.out or run.folder / "queries" / _slug(label)
+    out = args.out or args.run / "queries" / _slug(label)
     try:
         out.mkdir(parents=True, exist_ok=True)
         ids = [m.instance.id for m in matches]
         written = []
-        frame = args.pixel[0] if args.pixel is not None else best_view(run, ids[:1])
+        frame = args.pixel[0] if args.pixel is not None else None
+        if run is None and not (args.no_render and args.no_export):
+            run = load_run(args.run, instances)
         if not args.no_render:
+            from stamics_warp.semantics.query import best_view, highlight, render_instances
+
+            frame = frame if frame is not None else best_view(run, ids[:1])
             import cv2
 
             # at least 640 px across, so the names stay readable on small runs

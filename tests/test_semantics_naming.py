@@ -9,7 +9,8 @@ from test_semantics_toyscene import orbit
 
 from stamics_warp.camera import Intrinsics
 from stamics_warp.semantics.config import NamingConfig, SemanticsConfig
-from stamics_warp.semantics.naming import InstanceNamer, Vocabulary, imagenet_classes, normalise_term
+from stamics_warp.semantics.naming import InstanceNamer
+from stamics_warp.semantics.vocabulary import Vocabulary, imagenet_classes, normalise_term
 from stamics_warp.semantics.query import InstanceRow, clip_relevancy, text_query
 
 INTR = Intrinsics(120, 120, 47.5, 35.5, 96, 72)

@@ -220,3 +220,37 @@ def test_instance_table_and_queries_on_the_finished_run(semantic_run, small_scen
     assert query.main([str(out / "nope"), "ball"]) == 2
     err = capsys.readouterr().err
     assert "empty query" in err and "outside the" in err and "not found" in err
+
+
+class BallClassifier:
+    """Says "soccer ball" for every mask: the namer's path without a network."""
+
+    def classify(self, frame, masks):
+        from stamics_warp.semantics.vocabulary import imagenet_classes
+
+        probs = torch.full((masks.shape[0], 1000), 0.4 / 999)
+        probs[:, imagenet_classes().index("soccer ball")] = 0.6
+        return probs
+
+
+def test_classifier_names_flow_into_classes_and_the_instance_table(small_scene, tmp_path):  # noqa: F811
+    from stamics_warp.semantics.config import SemanticsConfig
+    from stamics_warp.semantics.frontend import SemanticFrontEnd
+    from stamics_warp.semantics.map_semantics import MapSemantics, NameSource
+
+    ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
+    cfg = SemanticsConfig(segmenter="gt", window_size=3)
+    sem = MapSemantics(cfg, torch.device("cpu"), tmp_path, labels=None,
+                       frontend=SemanticFrontEnd(cfg, classifier=BallClassifier()))
+    for i in range(FRAMES):
+        sem.observe(ds[i], ds[i].c2w)
+    sem.flush()
+    classes = sem.instance_classes()
+    assert classes and all(c.source is NameSource.IMAGENET and c.class_name == "ball" for c in classes.values())
+    assert len({c.class_id for c in classes.values()}) == 1  # one class id per word
+    assert all(c.confidence == pytest.approx(0.6 + 8 * 0.4 / 999, rel=1e-4) for c in classes.values())  # 9 ball classes
+    features = torch.stack([sem.codes.code(i) for i in sorted(classes)])
+    inst, cls, names, instance_names = sem.decode_gaussians(features)
+    assert set(names.values()) == {"ball"} and all(n == f"ball_{i}" for i, n in instance_names.items())
+    rows = json.loads(sem.write_instance_table(inst).read_text())["instances"]
+    assert {r["id"] for r in rows} == set(classes) and all(r["gaussians"] == 1 and r["views"] >= 1 for r in rows)

@@ -9,33 +9,24 @@
 Network backends (SAM, SAM2, CLIP/OpenCLIP) live in :mod:`stamics_warp.semantics.backends` and
 import their packages only when chosen. See docs/semantics.md.
 """
-from stamics_warp.semantics.config import (
-    EdgeMode,
-    EncoderKind,
-    HandcraftedEncoderConfig,
-    RGBDSegmenterConfig,
-    SegmenterKind,
-    SemanticsConfig,
-)
-from stamics_warp.semantics.consistency import ConsistencyResult, update_labels
-from stamics_warp.semantics.frontend import SemanticFrontEnd
-from stamics_warp.semantics.masks import FrameSemantics
-from stamics_warp.semantics.metrics import SegmentationMetrics, evaluate_sequence
-from stamics_warp.semantics.tracker import InstanceTracker, WindowUpdate
+from importlib import import_module
 
-__all__ = [
-    "ConsistencyResult",
-    "EdgeMode",
-    "EncoderKind",
-    "FrameSemantics",
-    "HandcraftedEncoderConfig",
-    "InstanceTracker",
-    "RGBDSegmenterConfig",
-    "SegmentationMetrics",
-    "SegmenterKind",
-    "SemanticFrontEnd",
-    "SemanticsConfig",
-    "WindowUpdate",
-    "evaluate_sequence",
-    "update_labels",
-]
+# Exported names and the submodule that defines each; imported on first use (PEP 562), so that
+# importing one submodule (a text query's vocabulary) does not pull in torch.
+_EXPORTS = {
+    "EdgeMode": "config", "EncoderKind": "config", "HandcraftedEncoderConfig": "config",
+    "RGBDSegmenterConfig": "config", "SegmenterKind": "config", "SemanticsConfig": "config",
+    "ConsistencyResult": "consistency", "update_labels": "consistency",
+    "SemanticFrontEnd": "frontend",
+    "FrameSemantics": "masks",
+    "SegmentationMetrics": "metrics", "evaluate_sequence": "metrics",
+    "InstanceTracker": "tracker", "WindowUpdate": "tracker",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(f"stamics_warp.semantics.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'stamics_warp.semantics' has no attribute {name!r}")

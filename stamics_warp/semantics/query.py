@@ -19,14 +19,21 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from stamics_warp.camera import Intrinsics
-from stamics_warp.gaussians import GaussianMap
-from stamics_warp.semantics.codes import InstanceCodes
-from stamics_warp.semantics.naming import Vocabulary, normalise_term
+from stamics_warp.semantics.vocabulary import Vocabulary, normalise_term
+
+if TYPE_CHECKING:  # torch and the map load only where a query needs them: a text query runs without
+    import torch
+
+    from stamics_warp.camera import Intrinsics
+    from stamics_warp.gaussians import GaussianMap
+    from stamics_warp.semantics.codes import InstanceCodes
+
+#: Where a run keeps its instance table.
+INSTANCE_TABLE = Path("semantics") / "instances.json"
 
 #: LERF's canonical negatives (Kerr et al. 2023) and its softmax temperature.
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
@@ -88,39 +95,55 @@ class RunMap:
 
     def gaussians_of(self, ids: list[int]) -> torch.Tensor:
         """[N] bool: the Gaussians decoded as any of ``ids``."""
+        import torch
+
         return torch.isin(self.gmap.instance_ids, torch.tensor(ids, dtype=torch.int64))
 
     def known_names(self) -> list[str]:
         return sorted({r.class_name for r in self.instances.values()})
 
 
-def load_run(folder: str | Path) -> RunMap:
-    """Load a finished run for queries.
+def load_instance_table(folder: str | Path) -> dict[int, InstanceRow]:
+    """A run's ``semantics/instances.json`` (no torch needed).
 
-    Args:
-        folder: a SLAM output folder with checkpoint.pt (and semantics/instances.json).
     Raises:
-        FileNotFoundError / ValueError: naming the missing or malformed file.
+        FileNotFoundError / ValueError: naming the missing folder or file, or the malformed file.
     """
-    from stamics_warp.export.checkpoint import CHECKPOINT_NAME, load_checkpoint_for_export
-
     folder = Path(folder).expanduser()
     if not folder.is_dir():
         raise FileNotFoundError(f"run folder not found: {folder}")
+    path = folder / INSTANCE_TABLE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: the run has no instance table (a run without semantics, "
+                                "or one made before instance tables existed: rerun it)")
+    try:
+        rows = json.loads(path.read_text())["instances"]
+        return {int(r["id"]): InstanceRow(int(r["id"]), str(r["name"]), str(r["class"]), str(r["source"]),
+                                          float(r["confidence"]), [(str(w), float(p)) for w, p in r["candidates"]],
+                                          int(r["gaussians"]), int(r.get("views", 0))) for r in rows}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not an instance table ({type(exc).__name__}: {exc})") from None
+
+
+def load_run(folder: str | Path, instances: dict[int, InstanceRow] | None = None) -> RunMap:
+    """Load a finished run for queries that need the map (render, export, pixel, CLIP).
+
+    Args:
+        folder: a SLAM output folder with checkpoint.pt and semantics/instances.json.
+        instances: the instance table when already read.
+    Raises:
+        FileNotFoundError / ValueError: naming the missing or malformed file.
+    """
+    import torch
+
+    from stamics_warp.export.checkpoint import CHECKPOINT_NAME, load_checkpoint_for_export
+    from stamics_warp.semantics.codes import InstanceCodes
+
+    folder = Path(folder).expanduser()
+    instances = load_instance_table(folder) if instances is None else instances
     gmap, poses, intrinsics = load_checkpoint_for_export(folder)
     if poses is None or intrinsics is None:
         raise ValueError(f"{folder / CHECKPOINT_NAME}: no trajectory or camera; queries need a SLAM run's checkpoint")
-    table_path = folder / "semantics" / "instances.json"
-    if not table_path.is_file():
-        raise FileNotFoundError(f"{table_path} not found: the run has no instance table (a run without semantics, "
-                                "or one made before instance tables existed: rerun it)")
-    try:
-        rows = json.loads(table_path.read_text())["instances"]
-        instances = {int(r["id"]): InstanceRow(int(r["id"]), str(r["name"]), str(r["class"]), str(r["source"]),
-                                               float(r["confidence"]), [(str(w), float(p)) for w, p in r["candidates"]],
-                                               int(r["gaussians"]), int(r.get("views", 0))) for r in rows}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{table_path}: not an instance table ({type(exc).__name__}: {exc})") from None
     payload = torch.load(str(folder / CHECKPOINT_NAME), map_location="cpu", weights_only=True)
     if not payload.get("semantics"):
         raise ValueError(f"{folder / CHECKPOINT_NAME}: a run without semantics (semantics.enabled was false)")
@@ -187,6 +210,8 @@ def clip_relevancy(text: torch.Tensor, instance_features: torch.Tensor, canonica
     Returns:
         [K] relevancy in (0, 1); above 0.5 the query beats every canonical phrase.
     """
+    import torch
+
     if text.ndim != 1 or instance_features.ndim != 2 or canonical.ndim != 2:
         raise ValueError(f"clip_relevancy: expected [D], [K, D], [P, D]; got {tuple(text.shape)}, "
                          f"{tuple(instance_features.shape)}, {tuple(canonical.shape)}")
@@ -201,6 +226,8 @@ def clip_relevancy(text: torch.Tensor, instance_features: torch.Tensor, canonica
 
 def clip_query(run: RunMap, query: str, encoder, min_score: float = 0.5) -> list[Match]:
     """Rank instances by CLIP relevancy (``encoder``: a ClipEncoder with a tokenizer)."""
+    import torch
+
     if not run.clip_features:
         raise ValueError(f"{run.folder}: the run was made with encoder {run.encoder!r}; CLIP relevancy needs a run "
                          "with semantics.encoder clip or openclip")
@@ -250,6 +277,8 @@ def render_instances(run: RunMap, frame: int, device: str = "cpu", width: int | 
     Returns:
         ids [H, W] int64 (0 = none; map_semantics.decode_render) and colour [H, W, 3] float32 in [0, 1].
     """
+    import torch
+
     from stamics_warp.render import RenderSettings, render
     from stamics_warp.semantics.map_semantics import decode_render
 
@@ -268,6 +297,8 @@ def render_instances(run: RunMap, frame: int, device: str = "cpu", width: int | 
 
 def best_view(run: RunMap, ids: list[int]) -> int:
     """The frame whose camera sees the most of these instances' Gaussians (centres in the image, in front)."""
+    import torch
+
     sel = run.gaussians_of(ids)
     pts = run.gmap.means[sel].double()
     if pts.shape[0] == 0:
