@@ -10,6 +10,7 @@ that has them, e.g. (docs/semantics.md):
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -129,6 +130,91 @@ def test_sam2_checkpoint_roundtrip_and_masks(tmp_path, frames):
     with pytest.raises(FileNotFoundError, match="sam2_config"):
         load_sam2(ckpt, "configs/none.yaml")
 
+
+
+SAFE_SAM2_YAML = """\
+# @package _global_
+model:
+  _target_: sam2.modeling.sam2_base.SAM2Base
+  image_encoder:
+    _target_: sam2.modeling.backbones.image_encoder.ImageEncoder
+    trunk:
+      _target_: sam2.modeling.backbones.hieradet.Hiera
+      embed_dim: 96
+  image_size: 1024
+"""
+
+
+@pytest.fixture
+def no_sam2_import(monkeypatch):
+    """Fail loudly if the loader gets as far as importing sam2 or hydra."""
+    import stamics_warp.semantics.backends.sam as sam
+
+    def forbidden(module, package, purpose):
+        raise AssertionError(f"{module} imported before the config was checked")
+
+    monkeypatch.setattr(sam, "require", forbidden)
+    return sam
+
+
+@pytest.mark.parametrize("text, key, target", [
+    (SAFE_SAM2_YAML.replace("sam2.modeling.backbones.hieradet.Hiera", "os.system"),
+     "model.image_encoder.trunk._target_", "'os.system'"),
+    ("model:\n  _target_: sam2.modeling.sam2_base.SAM2Base\n  blocks:\n    - _target_: builtins.eval\n",
+     "model.blocks[0]._target_", "'builtins.eval'"),
+    ("model:\n  _target_: {nested: 1}\n", "model._target_", "{'nested': 1}"),
+    ("_target_: subprocess.run\n", "_target_", "'subprocess.run'"),
+])
+def test_sam2_config_naming_other_callables_is_refused_before_hydra(tmp_path, no_sam2_import, text, key, target):
+    """hydra's instantiate calls any _target_: a user's YAML may name only SAM2's own classes, and
+    is refused (file and key named) before sam2 or hydra is imported."""
+    path = tmp_path / "evil.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=re.escape(f"{path}: {key} = {target} is not one of SAM2's model classes")):
+        no_sam2_import.build_sam2_model(path)
+    with pytest.raises(ValueError, match="evil.yaml"):
+        no_sam2_import.load_sam2(_dummy_checkpoint(tmp_path), path)
+
+
+def test_sam2_overrides_naming_other_callables_are_refused(tmp_path, no_sam2_import):
+    path = tmp_path / "sam2_small.yaml"
+    path.write_text(SAFE_SAM2_YAML)
+    for override in ("model._target_=os.system", "+model.image_encoder.neck._target_='posix.system'",
+                     "model.image_encoder._target_=sam2.modeling.sam2_base.SAM2Base.__init__"):
+        with pytest.raises(ValueError, match=re.escape(f"(override {override!r})") + ".*not one of SAM2's"):
+            no_sam2_import.build_sam2_model(path, [override])
+
+
+def test_sam2_own_targets_pass_the_check(tmp_path):
+    from stamics_warp.semantics.backends.sam import SAM2_TARGETS, check_sam2_targets, read_sam2_config
+
+    path = tmp_path / "ok.yaml"
+    path.write_text(SAFE_SAM2_YAML)
+    assert read_sam2_config(path)["model"]["image_size"] == 1024
+    check_sam2_targets({"model": {"_target_": "sam2.sam2_video_predictor.SAM2VideoPredictor",
+                                  "layers": [{"_target_": t} for t in sorted(SAM2_TARGETS)]}}, "tree")
+    (tmp_path / "bad.yaml").write_text("model: [unclosed\n")
+    with pytest.raises(ValueError, match="bad.yaml: not a YAML config"):
+        read_sam2_config(tmp_path / "bad.yaml")
+
+
+def test_sam2_shipped_configs_name_only_known_targets():
+    sam2 = pytest.importorskip("sam2")
+    from pathlib import Path
+
+    from stamics_warp.semantics.backends.sam import read_sam2_config
+
+    configs = Path(sam2.__path__[0]) / "configs"
+    shipped = sorted([*(configs / "sam2").glob("*.yaml"), *(configs / "sam2.1").glob("*.yaml")])  # not training/
+    assert shipped
+    for path in shipped:
+        read_sam2_config(path)
+
+
+def _dummy_checkpoint(tmp_path):
+    path = tmp_path / "sam2_dummy.pt"
+    torch.save({"model": {}}, path)
+    return path
 
 # ----------------------------------------------------------------------------- CLIP / OpenCLIP
 TINY_CLIP = {

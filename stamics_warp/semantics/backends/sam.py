@@ -156,6 +156,88 @@ class SamSegmenter(_AutomaticMaskSegmenter):
         return cls(model, cfg.points_per_side, cfg.pred_iou_thresh, cfg.stability_score_thresh)
 
 
+#: Every ``_target_`` a SAM2 model config may name: those of SAM2's own configs (sam2/configs/sam2
+#: and sam2/configs/sam2.1, all four sizes; facebookresearch/sam2 at 2b90b9f) and the predictor
+#: classes sam2.build_sam substitutes for video. hydra's ``instantiate`` calls whatever a
+#: ``_target_`` names (``os.system`` included), so a config is data only within this list.
+SAM2_TARGETS = frozenset({
+    "sam2.modeling.sam2_base.SAM2Base",
+    "sam2.modeling.backbones.image_encoder.ImageEncoder",
+    "sam2.modeling.backbones.image_encoder.FpnNeck",
+    "sam2.modeling.backbones.hieradet.Hiera",
+    "sam2.modeling.position_encoding.PositionEmbeddingSine",
+    "sam2.modeling.memory_attention.MemoryAttention",
+    "sam2.modeling.memory_attention.MemoryAttentionLayer",
+    "sam2.modeling.sam.transformer.RoPEAttention",
+    "sam2.modeling.memory_encoder.MemoryEncoder",
+    "sam2.modeling.memory_encoder.MaskDownSampler",
+    "sam2.modeling.memory_encoder.Fuser",
+    "sam2.modeling.memory_encoder.CXBlock",
+    "sam2.sam2_video_predictor.SAM2VideoPredictor",
+    "sam2.sam2_video_predictor.SAM2VideoPredictorVOS",
+})
+_TARGET_KEY = "_target_"
+
+
+def check_sam2_targets(tree, source: str, where: str = "") -> None:
+    """Refuse a SAM2 config that names a ``_target_`` outside :data:`SAM2_TARGETS`.
+
+    Args:
+        tree: the config as plain dicts and lists (``yaml.safe_load``, ``OmegaConf.to_container``).
+        source: the file (and overrides) it came from, for the message.
+        where: dotted key of ``tree`` inside the whole config.
+    Raises:
+        ValueError: naming the file, the key and the target.
+    """
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            name = f"{where}.{key}" if where else str(key)
+            if key == _TARGET_KEY and not (isinstance(value, str) and value in SAM2_TARGETS):
+                raise ValueError(f"segmenter 'sam2': {source}: {name} = {value!r} is not one of SAM2's model classes; "
+                                 "refusing to build it (hydra would call whatever a _target_ names)")
+            check_sam2_targets(value, source, name)
+    elif isinstance(tree, list):
+        for i, value in enumerate(tree):
+            check_sam2_targets(value, source, f"{where}[{i}]")
+
+
+def _check_override_targets(overrides: list[str], source: str) -> None:
+    """The ``..._target_=value`` overrides, checked before OmegaConf is imported (values parsed
+    as YAML, as OmegaConf's dotlists are)."""
+    import yaml
+
+    for item in overrides:
+        key, _, value = item.partition("=")
+        key = key.strip().lstrip("+~")  # hydra's append / delete prefixes
+        parent, _, last = key.rpartition(".")
+        if last == _TARGET_KEY:
+            try:
+                parsed = yaml.safe_load(value)
+            except yaml.YAMLError:
+                parsed = value
+            check_sam2_targets({_TARGET_KEY: parsed}, f"{source} (override {item!r})", parent)
+
+
+def read_sam2_config(path: Path) -> dict:
+    """A SAM2 model yaml as plain data, its ``_target_``s checked (:func:`check_sam2_targets`).
+
+    Needs neither sam2 nor hydra: a config is refused before either is imported.
+
+    Raises:
+        ValueError: not YAML, not a mapping, or a target outside :data:`SAM2_TARGETS`.
+    """
+    import yaml
+
+    try:
+        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"segmenter 'sam2': {path}: not a YAML config ({type(exc).__name__})") from None
+    if not isinstance(tree, dict):
+        raise ValueError(f"segmenter 'sam2': {path}: a SAM2 config is a mapping with a 'model' key")
+    check_sam2_targets(tree, str(path))
+    return tree
+
+
 def _sam2_config_path(config: str | Path) -> Path:
     """A sam2 model yaml: a file on disk, or a config shipped inside the sam2 package."""
     p = Path(config).expanduser()
@@ -174,16 +256,26 @@ def _sam2_config_path(config: str | Path) -> Path:
 def build_sam2_model(config: str | Path, overrides: list[str] | None = None, video: bool = False):
     """Instantiate a (random) SAM2 model from its yaml, as sam2.build_sam does, without hydra's search path.
 
+    The config is data: every ``_target_`` it (or an override) names must be one of SAM2's own
+    model classes (:data:`SAM2_TARGETS`), checked on the file before sam2 or hydra is imported
+    and again on the merged, resolved config just before hydra instantiates it.
+
     Args:
         config: yaml path or shipped config name.
         overrides: OmegaConf dotlist overrides ("model.image_size=256").
         video: build the SAM2VideoPredictor class (memory-bank propagation) instead of SAM2Base.
+    Raises:
+        ValueError: a ``_target_`` outside :data:`SAM2_TARGETS` (file and key named), or not YAML.
+        FileNotFoundError / ImportError: no such config, or sam2 missing.
     """
+    path = _sam2_config_path(config)
+    read_sam2_config(path)
+    _check_override_targets(list(overrides or []), str(path))
     require("sam2", "sam2", "segmenter 'sam2'")
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.load(str(_sam2_config_path(config)))
+    cfg = OmegaConf.load(str(path))
     extra = [
         # the post-processing sam2.build_sam applies for inference
         "model.sam_mask_decoder_extra_args.dynamic_multimask_via_stability=true",
@@ -198,6 +290,8 @@ def build_sam2_model(config: str | Path, overrides: list[str] | None = None, vid
         ]
     cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(extra + list(overrides or [])))
     OmegaConf.resolve(cfg)
+    # what hydra will call, after overrides and interpolations: the same rule
+    check_sam2_targets(OmegaConf.to_container(cfg, resolve=True), f"{path} with overrides {list(overrides or [])}")
     return instantiate(cfg.model, _recursive_=True).eval()
 
 
