@@ -13,7 +13,9 @@ Scenes: ``default`` (the embedded generated scene, configs/default.yaml), ``seed
 generated scene: seed 4, 60 frames at 200x150, written to outputs/scenes/seed4), ``tum``
 (configs/tum.yaml on ``--data-tum``), ``replica`` (configs/replica.yaml on ``--data-replica``).
 Each run writes its own folder under ``--out``; the table (markdown) is printed and written to
-``OUT/ablation.md`` with every run's figures in ``OUT/ablation.json``.
+``OUT/ablation.md`` with every run's figures in ``OUT/ablation.json``. Every run's folder is
+checked before the first run starts: one that already holds a run is refused unless
+``--overwrite`` (scripts/reconstruct.py's rule, stamics_warp.run_folder).
 """
 from __future__ import annotations
 
@@ -78,14 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default=None, help="cpu, cuda or auto")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override for every run (repeatable)")
+    ap.add_argument("--overwrite", action="store_true", help="replace earlier runs in the runs' folders")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
+    from stamics_warp.atomic import write_text
     from stamics_warp.config import ConfigError, load_config
+    from stamics_warp.run_folder import check_run_folder
     from stamics_warp.slam import SLAMDiverged, run_slam
 
     results: list[dict] = []
     try:
+        runs = []  # every config and folder checked before the first run: no failure hours in
         for scene in args.scenes:
             name, scene_overrides = scene_args(scene, args)
             for variant in args.variants:
@@ -93,12 +99,14 @@ def main(argv: list[str] | None = None) -> int:
                     overrides = [*scene_overrides, *VARIANTS[variant], f"seed={seed}", *args.overrides]
                     if args.device:
                         overrides.append(f"device={args.device}")
-                    cfg = load_config(name, overrides)
                     out = args.out / f"{scene}_{variant.replace(' ', '_')}_seed{seed}"
-                    print(f"== {scene} / {variant} / seed {seed} -> {out}", flush=True)
-                    res = run_slam(cfg, out, max_frames=args.frames, progress=not args.no_progress)
-                    results.append({"scene": scene, "variant": variant, "seed": seed, "out": str(out),
-                                    "overrides": overrides, "metrics": res.metrics})
+                    check_run_folder(out, overwrite=args.overwrite)
+                    runs.append((scene, variant, seed, overrides, load_config(name, overrides), out))
+        for scene, variant, seed, overrides, cfg, out in runs:
+            print(f"== {scene} / {variant} / seed {seed} -> {out}", flush=True)
+            res = run_slam(cfg, out, max_frames=args.frames, progress=not args.no_progress, overwrite=args.overwrite)
+            results.append({"scene": scene, "variant": variant, "seed": seed, "out": str(out),
+                            "overrides": overrides, "metrics": res.metrics})
     except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -114,8 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     note = (f"\n\n{len(args.seeds)} run(s) per row (seeds {args.seeds}: mean (min-max)); overrides for every run: "
             f"{args.overrides or 'none'}; frames: {args.frames or 'all'}.\n")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ablation.md").write_text(table + note)
-    (args.out / "ablation.json").write_text(json.dumps(results, indent=1))
+    write_text(args.out / "ablation.md", table + note)
+    write_text(args.out / "ablation.json", json.dumps(results, indent=1))
     print(table + note)
     return 0
 

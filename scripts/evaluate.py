@@ -9,6 +9,7 @@ rewrites OUT/metrics.json, the trajectories and the pictures.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -26,16 +27,22 @@ def main(argv: list[str] | None = None) -> int:
 
     from stamics_warp.config import ConfigError, load_config
     from stamics_warp.outputs import evaluate_run
-    from stamics_warp.slam import CHECKPOINT_NAME, choose_device, load_checkpoint, open_sequence
+    from stamics_warp.resume import check_same_data, data_identity
+    from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME
+    from stamics_warp.slam import choose_device, load_checkpoint, open_sequence
 
     out = Path(args.out)
     try:
-        if not (out / "config.yaml").is_file():
-            raise FileNotFoundError(f"{out / 'config.yaml'} not found: is {out} a reconstruct output folder?")
-        cfg = load_config(out / "config.yaml")
+        if not (out / CONFIG_NAME).is_file():
+            raise FileNotFoundError(f"{out / CONFIG_NAME} not found: is {out} a reconstruct output folder?")
+        cfg = load_config(out / CONFIG_NAME)
         device = choose_device(args.device)
         state, _ = load_checkpoint(out / CHECKPOINT_NAME, device)
-        ds = open_sequence(cfg, args.data, progress=not args.no_progress)
+        if args.data is not None:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.data))
+        check_same_data(out / CHECKPOINT_NAME, state.data, data_identity(cfg), what="evaluate")
+        ds = open_sequence(cfg, progress=not args.no_progress)
+        check_same_data(out / CHECKPOINT_NAME, state.data, data_identity(cfg, ds), what="evaluate")
         metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress=not args.no_progress,
                                exposures=state.exposures, codes=state.instance_codes())
     except (ConfigError, FileNotFoundError, ValueError) as exc:

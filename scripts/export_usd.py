@@ -5,8 +5,11 @@
 
 OUTDIR is a SLAM output folder holding checkpoint.pt; a checkpoint file or a GaussianMap.save()
 file works too (the latter has no trajectory, so no camera is written). Without --out the file
-goes next to the input as scene.<usdc|usda|ply>. Exit status 2 on a user error (bad input or
-output path), with a one-line message.
+goes next to the input as scene.<usdc|usda|ply>. The export is levelled (upright along
+--up-axis) by the dataset's gravity the checkpoint recorded, else by the map's floor plane
+(docs/export.md); --no-upright keeps the SLAM frame (the first camera, y down). Every file is
+written atomically: a failed export leaves an existing file as it was. Exit status 2 on a user
+error (bad input or output path), with a one-line message.
 """
 from __future__ import annotations
 
@@ -21,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from stamics_warp.export import (  # noqa: E402
     ExportFormat, PlyOptions, UpAxis, UsdLayoutOptions, check_usd, export_scene, load_checkpoint_for_export,
 )
+from stamics_warp.gravity import export_up  # noqa: E402
+from stamics_warp.run_folder import EXPORT_STEM  # noqa: E402
 
 
 def _instance_names(path: str | None) -> dict[int, str] | None:
@@ -40,7 +45,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("input", help="SLAM output folder, checkpoint.pt, or GaussianMap.save() file")
     p.add_argument("--out", help="output file (.usd/.usdc/.usda/.ply); default: scene.<ext> next to the input")
     p.add_argument("--format", choices=[f.value for f in ExportFormat], help="default: from --out, else usd")
-    p.add_argument("--up-axis", choices=[a.value for a in UpAxis], default=UpAxis.Y.value)
+    p.add_argument("--up-axis", choices=[a.value for a in UpAxis], default=UpAxis.Y.value,
+                   help="the stage's up axis; the map is levelled so that up points along it")
+    p.add_argument("--no-upright", dest="upright", action="store_false",
+                   help="keep the SLAM world frame (the first camera, y down) instead of levelling the map")
     p.add_argument("--meters-per-unit", type=float, default=1.0)
     p.add_argument("--fps", type=float, default=30.0, help="camera time codes per second")
     p.add_argument("--sphere-sigma", type=float, default=UsdLayoutOptions.sphere_sigma,
@@ -59,16 +67,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         fmt = ExportFormat(args.format) if args.format else (ExportFormat.from_path(args.out) if args.out else ExportFormat.USD)
         src = Path(args.input)
-        out = Path(args.out) if args.out else (src if src.is_dir() else src.parent) / f"scene{fmt.default_suffix}"
+        out = Path(args.out) if args.out else (src if src.is_dir() else src.parent) / f"{EXPORT_STEM}{fmt.default_suffix}"
         t0 = time.perf_counter()
-        gmap, poses, intrinsics = load_checkpoint_for_export(src)
+        gmap, poses, intrinsics, known_up = load_checkpoint_for_export(src)
+        up = export_up(known_up, gmap.means.detach().cpu().numpy(), poses) if args.upright else None
+        if args.upright and up is None:
+            print("export_usd: warning: no trajectory and no recorded gravity; the map is written in its own frame",
+                  file=sys.stderr)
         if poses is not None and intrinsics is None:
             print("export_usd: warning: the checkpoint has poses but no intrinsics; writing no camera", file=sys.stderr)
             poses = None
         t1 = time.perf_counter()
         written = export_scene(
             gmap, out, fmt, poses_c2w=poses, intrinsics=intrinsics, instance_names=_instance_names(args.instance_names),
-            meters_per_unit=args.meters_per_unit, up_axis=args.up_axis, fps=args.fps,
+            meters_per_unit=args.meters_per_unit, up_axis=args.up_axis, fps=args.fps, up=up,
             usd_options=UsdLayoutOptions(sphere_sigma=args.sphere_sigma, include_splats=not args.no_splats,
                                          include_instancers=not args.no_instancers),
             ply_options=PlyOptions(include_sh_rest=args.sh_rest),
@@ -78,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"export_usd: error: {exc}", file=sys.stderr)
         return 2
     camera = f", camera with {len(poses)} frames" if poses is not None and fmt is not ExportFormat.PLY else ""
-    print(f"wrote {written} ({len(gmap)} Gaussians, {gmap.num_features} feature channels{camera}; "
+    level = f", levelled by the {up.source.value}" if up is not None else ""
+    print(f"wrote {written} ({len(gmap)} Gaussians, {gmap.num_features} feature channels{camera}{level}; "
           f"load {t1 - t0:.2f} s, export {t2 - t1:.2f} s)")
     if args.check and fmt is not ExportFormat.PLY:
         problems = check_usd(written)

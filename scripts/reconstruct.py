@@ -5,6 +5,10 @@
     python scripts/reconstruct.py --cfg replica.yaml --data ../shared/data/replica/room0
     python scripts/reconstruct.py --cfg tum --set tracking.iters=100 --frames 50
     python scripts/reconstruct.py --cfg default --resume        # continue an interrupted run
+    python scripts/reconstruct.py --cfg default --overwrite     # replace the run in outputs/default
+
+An output folder that is not empty is refused unless --resume (continue the run in it) or
+--overwrite (remove that run's own files first; a folder holding other files is refused).
 """
 from __future__ import annotations
 
@@ -26,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, e.g. --set tracking.iters=20 (repeatable)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace the run in OUT (removes only the files a run writes; other files are refused)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
@@ -37,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.cfg, overrides)
         out = Path(args.out) if args.out else Path("outputs") / cfg.name
         result = run_slam(cfg, out, data_root=args.data, max_frames=args.frames, resume=args.resume,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, overwrite=args.overwrite)
     except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

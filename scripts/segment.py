@@ -19,11 +19,11 @@ import time
 import warnings
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stamics_warp.atomic import write_image, write_text  # noqa: E402
 from stamics_warp.config import ConfigError, load_config  # noqa: E402
 from stamics_warp.data import LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
@@ -99,14 +99,14 @@ def run(args: argparse.Namespace) -> dict:
         def take(results) -> None:
             for sem in results:
                 updated[sem.frame_index] = sem.instance_map
-                cv2.imwrite(str(out / "instances" / f"instance{sem.frame_index:06d}.png"), sem.instance_map.astype(np.uint16))
+                write_image(out / "instances" / f"instance{sem.frame_index:06d}.png", sem.instance_map.astype(np.uint16))
 
         for pos in range(n):
             frame = ds[pos]
             sem = fe.process(frame)
             per_frame[frame.index] = sem.instance_map
             if args.save_per_frame:
-                cv2.imwrite(str(out / "instances_per_frame" / f"instance{frame.index:06d}.png"), sem.instance_map.astype(np.uint16))
+                write_image(out / "instances_per_frame" / f"instance{frame.index:06d}.png", sem.instance_map.astype(np.uint16))
             if frame.instance_ids is not None:
                 gt_maps[frame.index] = frame.instance_ids
             if pos in strip_at:
@@ -136,8 +136,7 @@ def run(args: argparse.Namespace) -> dict:
             preds, gts = [maps[k] for k in order], [gt_maps[k] for k in order]
             result[name] = evaluate_sequence(preds, gts, min_pixels=min_px).to_dict()
             result[name + "_all_pixels"] = evaluate_sequence(preds, gts, min_pixels=1).to_dict()
-    with open(out / "metrics.json", "w") as fh:
-        json.dump(result, fh, indent=1, default=str)
+    write_text(out / "metrics.json", json.dumps(result, indent=1, default=str))
 
     cols = sorted(strip_rgb)
     rows = [("per-frame labels", [per_frame[k] for k in cols]), ("consistency graph (S_updated)", [updated[k] for k in cols])]

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stamics_warp.atomic import atomic_path
+
 CHECKPOINT_VERSION = 1
 
 PARAM_NAMES = ("means", "log_radii", "opacity_logits", "colors", "features")
@@ -189,7 +191,9 @@ class GaussianMap:
             raise ValueError(f"{source}: {exc}") from None
 
     def save(self, path: str | Path) -> None:
-        torch.save(self.state_dict(), str(path))
+        """Write :meth:`state_dict` to ``path`` (atomically: a failed write keeps the previous file)."""
+        with atomic_path(path) as tmp:
+            torch.save(self.state_dict(), str(tmp))
 
     @staticmethod
     def load(path: str | Path, device: str | torch.device = "cpu") -> "GaussianMap":

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from stamics_warp.atomic import write_image, write_text
 from stamics_warp.camera import invert_poses
 from stamics_warp.data import RGBDDataset
 from stamics_warp.data.base import relative_poses
@@ -18,7 +19,12 @@ from stamics_warp.eval.image import MaskMode, depth_l1, ms_ssim, psnr, ssim
 from stamics_warp.eval.trajectory import ate, write_tum
 from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
+from stamics_warp.gravity import export_up
 from stamics_warp.render import RenderSettings, render_map
+from stamics_warp.run_folder import (
+    MAP_PLY_NAME, MAP_USD_NAME, METRICS_NAME, RENDER_GLOB, RENDERS_DIR, SEMANTICS_STRIP, TRAJ_EST_NAME, TRAJ_GT_NAME,
+    TRAJECTORY_PICTURE, render_name,
+)
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import decode_render, read_targets
 from stamics_warp.semantics.metrics import evaluate_sequence
@@ -263,7 +269,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
     n = len(w2c)
     est_c2w = invert_poses(w2c)
     timestamps = ds.timestamps()[:n]
-    write_tum(out / "traj_est.txt", timestamps, est_c2w)
+    write_tum(out / TRAJ_EST_NAME, timestamps, est_c2w)
     gt_all = ds.gt_c2w()
     metrics: dict = {"dataset": ds.name, "frames": n, "gaussians": len(gmap),
                      "resolution": f"{ds.intrinsics.width}x{ds.intrinsics.height}", "device": str(device)}
@@ -271,12 +277,12 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
     if gt_all is not None:
         gt = relative_poses(gt_all[:n])  # in the run's world frame, the first camera
         if np.all(np.isfinite(gt)):
-            write_tum(out / "traj_gt.txt", timestamps, gt)
+            write_tum(out / TRAJ_GT_NAME, timestamps, gt)
             if n >= 2:
                 res = ate(est_c2w, gt)
                 metrics.update(ate_rmse_cm=100 * res.rmse_m, ate_mean_cm=100 * res.mean_m,
                                ate_median_cm=100 * res.median_m, ate_max_cm=100 * res.max_m)
-    cv2.imwrite(str(out / "trajectory.png"), trajectory_picture(est_c2w, gt))
+    write_image(out / TRAJECTORY_PICTURE, trajectory_picture(est_c2w, gt))
     targets = read_targets(out, list(range(n))) if codes is not None else None
     render_metrics, pictures = evaluate_rendering(gmap, ds, w2c, device, cfg.output.eval_every, cfg.render.settings(),
                                                   progress=progress, splatam_every=cfg.output.splatam_eval_every,
@@ -286,12 +292,20 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
     if codes is not None:
         metrics["semantic_map_instances"] = int(gmap.instance_ids[gmap.instance_ids >= 0].unique().numel())
         metrics["semantic_labelled_gaussians"] = float((gmap.instance_ids >= 0).float().mean()) if len(gmap) else 0.0
-    (out / "renders").mkdir(exist_ok=True)
+    renders = out / RENDERS_DIR
+    renders.mkdir(exist_ok=True)
+    chosen = [(i, pic) for i, pic in pictures if i >= 0][: cfg.output.image_frames]
+    keep = {render_name(i) for i, _ in chosen}
+    for old in renders.glob(RENDER_GLOB):  # an earlier evaluation's pictures of other frames are stale
+        if old.name not in keep:
+            old.unlink()
+    for i, pic in chosen:
+        write_image(renders / render_name(i), pic)
     strip = [pic for i, pic in pictures if i < 0]
-    for i, pic in [(i, pic) for i, pic in pictures if i >= 0][: cfg.output.image_frames]:
-        cv2.imwrite(str(out / "renders" / f"frame{i:06d}.png"), pic)
     if strip:
-        save_strip(out / "semantics_strip.png", strip[0])
+        save_strip(out / SEMANTICS_STRIP, strip[0])
+    else:
+        (out / SEMANTICS_STRIP).unlink(missing_ok=True)
     if stats:
         frame_s = [s["frame_s"] for s in stats]
         # frame 0 maps for first_frame_iters: reported apart; the start-up before it as well
@@ -309,23 +323,26 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
         metrics["semantics_seconds_per_frame"] = float(np.mean([s["semantics_s"] for s in stats]))
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
-        raise RuntimeError(f"refusing to write non-finite metrics {bad} to {out / 'metrics.json'}")
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        raise RuntimeError(f"refusing to write non-finite metrics {bad} to {out / METRICS_NAME}")
+    write_text(out / METRICS_NAME, json.dumps(metrics, indent=2))
     return metrics
 
 
 def write_outputs(out: Path, cfg, ds: RGBDDataset, state, device, progress: bool) -> dict:
-    """Evaluate and export at the end of a run."""
+    """Evaluate and export at the end of a run (the exports levelled: stamics_warp.gravity)."""
     metrics = evaluate_run(out, cfg, ds, state.gmap, state.w2c, device, state.stats, progress, state.exposures,
                            codes=state.instance_codes())
     est_c2w = invert_poses(state.w2c)
     from stamics_warp.export import export_scene
 
+    up = None
+    if cfg.output.export_usd or cfg.output.export_ply:
+        up = export_up(state.up, state.gmap.means.detach().cpu().numpy(), est_c2w)
     if cfg.output.export_usd:
         try:
-            export_scene(state.gmap, out / "map.usdc", poses_c2w=est_c2w, intrinsics=ds.intrinsics)
+            export_scene(state.gmap, out / MAP_USD_NAME, poses_c2w=est_c2w, intrinsics=ds.intrinsics, up=up)
         except ImportError as exc:
             warnings.warn(f"USD export skipped: {exc}", stacklevel=2)
     if cfg.output.export_ply:
-        export_scene(state.gmap, out / "map.ply")
+        export_scene(state.gmap, out / MAP_PLY_NAME, poses_c2w=est_c2w, up=up)
     return metrics

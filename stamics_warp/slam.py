@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -15,21 +16,25 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from stamics_warp.atomic import atomic_path, write_text
 from stamics_warp.camera import Intrinsics, invert_poses
 from stamics_warp.config import SLAMConfig, config_to_dict
 from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_dataset
 from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
+from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
 from stamics_warp.mapping import SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
 from stamics_warp.render import check_render_inputs, render_map
+from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
+from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, check_run_folder
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import MapSemantics, SemanticTarget
 from stamics_warp.tracking import SemanticTrackingTarget, constant_velocity, refine_with_semantics, track_frame
 
-CHECKPOINT_NAME = "checkpoint.pt"
 #: 2: semantics (the front end's state, the frames' targets, the instance codes); loads with
-#: torch.load(weights_only=True): tensors, numbers, strings, lists and dicts only.
+#: torch.load(weights_only=True): tensors, numbers, strings, lists and dicts only. Optional keys
+#: added since (absent in older format-2 files): "data" (resume.data_identity), "up" (gravity).
 CHECKPOINT_FORMAT = 2
 
 
@@ -123,6 +128,8 @@ class SLAMState:
     stats: list[dict] = field(default_factory=list)
     exposures: list[torch.Tensor] = field(default_factory=list)  # [2] (log_gain, bias) per processed frame
     semantics: dict | None = None  # MapSemantics.state_dict() (None: a run without semantics)
+    data: dict = field(default_factory=dict)  # resume.data_identity of the frames (a legacy subset: older files)
+    up: UpDirection | None = None  # the dataset's up direction in the run's world (gravity.dataset_up)
 
     def instance_codes(self) -> InstanceCodes | None:
         """The run's instance codes (decoding the map's channels), or None without semantics."""
@@ -144,10 +151,11 @@ def save_checkpoint(path: Path, state: SLAMState, cfg: SLAMConfig, ds: RGBDDatas
         "stats": state.stats,
         "config": config_to_dict(cfg),
         "semantics": state.semantics,
+        DATA_KEY: state.data,
+        "up": state.up.to_dict() if state.up is not None else None,
     }
-    tmp = path.with_suffix(".tmp")
-    torch.save(payload, str(tmp))
-    tmp.replace(path)  # atomic: an interruption never leaves a half-written checkpoint
+    with atomic_path(path) as tmp:  # an interruption or a full disk never leaves a half-written checkpoint
+        torch.save(payload, str(tmp))
 
 
 def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
@@ -175,6 +183,8 @@ def load_checkpoint(path: Path, device: torch.device) -> tuple[SLAMState, dict]:
         # checkpoints written before exposure was estimated: every frame as the map
         exposures=[e.to(device) for e in payload.get("exposures", [])] or [identity_exposure(device) for _ in payload["w2c"]],
         semantics=payload.get("semantics"),
+        data=payload.get(DATA_KEY) or legacy_identity(payload),
+        up=UpDirection.from_dict(payload.get("up"), source=str(path)),
     )
     return state, payload.get("config", {})
 
@@ -208,50 +218,70 @@ def run_slam(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    overwrite: bool = False,
 ) -> SLAMResult:
     """Run the whole pipeline and write the output folder.
 
+    Everything a user can get wrong is checked before the run changes anything in ``out_dir``
+    (stamics_warp.run_folder's rule, the checkpoint's data and frame count).
+
     Args:
         cfg: the configuration.
-        out_dir: output folder (created).
-        data_root: overrides cfg.data.root.
+        out_dir: output folder (created); a folder that is not empty needs ``resume`` or ``overwrite``.
+        data_root: overrides cfg.data.root (and is recorded in config.yaml as such).
         max_frames: process at most this many frames.
-        resume: continue from out_dir/checkpoint.pt.
+        resume: continue from out_dir/checkpoint.pt (its data must be this run's).
         progress: show a progress bar.
         stop_after: stop (after checkpointing) once this many frames are processed, without the
             final evaluation; used to test resuming.
+        overwrite: replace the run in out_dir (only a run's own files are removed).
+    Raises:
+        ValueError (RunFolderError, ConfigError...): a user error, before any work.
+        FileNotFoundError: no checkpoint to resume, or missing data.
+        SLAMDiverged: tracking or mapping failed (the last good checkpoint is kept).
     """
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--frames must be >= 1, got {max_frames}")
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output folder {out} is a file")
+    plan = check_run_folder(out, resume=resume, overwrite=overwrite)
     device = choose_device(cfg.device)
+    if data_root is not None:  # config.yaml then names the data the run read (evaluate.py reads it back)
+        cfg = replace(cfg, data=replace(cfg.data, root=str(data_root)))
+    ckpt_path = out / CHECKPOINT_NAME
+    state = None
+    if resume:
+        state, saved_cfg = load_checkpoint(ckpt_path, device)
+        check_same_data(ckpt_path, state.data, data_identity(cfg))  # before opening: that may generate a scene
+        if cfg.semantics.enabled and state.semantics is None:
+            raise ValueError(f"{ckpt_path}: written without semantics, but semantics.enabled is true: resume with "
+                             "--set semantics.enabled=false or rerun")
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
+        probe = out / WRITE_PROBE
         probe.touch()
         probe.unlink()
     except OSError as exc:
         raise ValueError(f"output folder {out} is not writable ({exc.strerror})") from None
-    ds = open_sequence(cfg, data_root, progress)
+    ds = open_sequence(cfg, None, progress)
     K = ds.intrinsics
     n_frames = len(ds) if max_frames is None else min(len(ds), max_frames)
+    identity = data_identity(cfg, ds)
+    if state is not None:
+        check_same_data(ckpt_path, state.data, identity)
+        check_frames(ckpt_path, state.next_frame, n_frames, len(ds), max_frames)
+        changes = config_changes(saved_cfg, cfg) if saved_cfg else []
+        if changes:
+            warnings.warn(f"resuming {ckpt_path} with a config that differs from the one it was written with: "
+                          + "; ".join(changes[:8]) + (f"; ... ({len(changes)} keys)" if len(changes) > 8 else ""),
+                          stacklevel=2)
+        state.data = identity
+    plan.apply()  # every check passed: now the previous run's files may go
+    up = state.up if state is not None and state.up is not None else dataset_up(ds)
     settings = replace(cfg.render.settings(), feature_geometry_grad=cfg.semantics.geometry_grad)
     gen = torch.Generator().manual_seed(cfg.seed)
-    ckpt_path = out / CHECKPOINT_NAME
-
-    if resume:
-        state, saved_cfg = load_checkpoint(ckpt_path, device)
-        if saved_cfg and saved_cfg != config_to_dict(cfg):
-            tqdm.write(f"warning: resuming {ckpt_path} with a config that differs from the one it was written with")
+    if state is not None:
         gen.set_state(state.rng_state)
-        if cfg.semantics.enabled and state.semantics is None:
-            raise ValueError(f"{ckpt_path}: written without semantics, but semantics.enabled is true: resume with "
-                             "--set semantics.enabled=false or rerun")
-    else:
-        state = None
-    (out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    write_text(out / CONFIG_NAME, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     semantics = None
     if cfg.semantics.enabled:
         # on a GPU the frames are segmented beside tracking (a worker thread): the host waits there
@@ -369,7 +399,7 @@ def run_slam(
             check_render_inputs(gmap.means, gmap.log_radii, gmap.opacity_logits, gmap.colors, gmap.features, w2c, K)
             scene_radius = float(depth.max()) / cfg.mapping.scene_radius_divisor
             state = SLAMState(gmap=gmap, w2c=[w2c], keyframe_ids=[], next_frame=0, scene_radius=scene_radius,
-                              rng_state=gen.get_state(), exposures=[identity_exposure(device)])
+                              rng_state=gen.get_state(), exposures=[identity_exposure(device)], data=identity, up=up)
         else:
             state.w2c.append(w2c)
             state.exposures.append(exposure)

@@ -51,13 +51,13 @@ def test_load_folder_checkpoint_and_plain_map(tmp_path):
     gmap = make_map()
     ckpt = write_checkpoint(tmp_path / "run", gmap)
     for source in (tmp_path / "run", ckpt):
-        loaded, poses, intr = load_checkpoint_for_export(source)
+        loaded, poses, intr, _ = load_checkpoint_for_export(source)
         assert torch.equal(loaded.means, gmap.means) and loaded.class_names == gmap.class_names
         assert poses.shape == (5, 4, 4) and poses.dtype == np.float64 and poses[3, 2, 3] == pytest.approx(0.3)
         assert intr == K
     gmap.save(tmp_path / "map.pt")
-    loaded, poses, intr = load_checkpoint_for_export(tmp_path / "map.pt")
-    assert len(loaded) == len(gmap) and poses is None and intr is None
+    loaded, poses, intr, up = load_checkpoint_for_export(tmp_path / "map.pt")
+    assert len(loaded) == len(gmap) and poses is None and intr is None and up is None
     # a pickled numpy array is not data torch.load(weights_only=True) reads: refused by name
     write_checkpoint(tmp_path / "np", gmap, poses=np.tile(np.eye(4), (2, 1, 1)))
     with pytest.raises(ValueError, match="np/checkpoint.pt: cannot read checkpoint"):
@@ -160,3 +160,27 @@ def test_script_reports_user_errors(tmp_path, cli, capsys):
     assert "is a file, not a folder" in capsys.readouterr().err
     assert cli.main([str(tmp_path / "run"), "--out", str(tmp_path / "x.ply"), "--format", "usd"]) == 2
     assert "does not match" in capsys.readouterr().err
+
+
+def test_script_levels_by_the_recorded_gravity_unless_no_upright(tmp_path, cli, capsys):
+    """export_usd.py levels the map by the up direction the run recorded (here: tilted 30 degrees
+    about x from the first camera's -y); --no-upright writes the SLAM frame."""
+    from stamics_warp.export.ply import _parse_header
+    from stamics_warp.gravity import UpDirection, UpSource
+
+    a = np.radians(30.0)
+    up = UpDirection(np.array([0.0, -np.cos(a), np.sin(a)]), UpSource.GENERATED_SCENE)
+    ckpt = write_checkpoint(tmp_path / "run", make_map())
+    state = torch.load(ckpt, weights_only=True)
+    state["up"] = up.to_dict()
+    torch.save(state, ckpt)
+    assert cli.main([str(tmp_path / "run"), "--format", "ply"]) == 0
+    assert "levelled by the generated scene (world z up)" in capsys.readouterr().out
+    ply = tmp_path / "run" / "scene.ply"
+    comments = _parse_header(ply, ply.read_bytes()).comments
+    level = np.array(json.loads(next(c for c in comments if c.startswith("stamics_world_to_file ")).split(" ", 1)[1]))
+    np.testing.assert_allclose(level[:3, :3] @ up.vector, [0.0, 1.0, 0.0], atol=1e-12)
+    assert cli.main([str(tmp_path / "run"), "--format", "ply", "--no-upright", "--out", str(tmp_path / "raw.ply")]) == 0
+    raw = tmp_path / "raw.ply"
+    assert not any(c.startswith("stamics_world_to_file") for c in _parse_header(raw, raw.read_bytes()).comments)
+    assert torch.equal(read_ply(raw).means, make_map().means)

@@ -3,6 +3,7 @@ outputs, and failure modes."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -169,10 +170,13 @@ def test_evaluate_script_reproduces_metrics(full_run):
     import scripts_evaluate as mod
 
     before = json.loads((full_run.out_dir / "metrics.json").read_text())
+    renders = sorted(p.name for p in (full_run.out_dir / "renders").iterdir())
+    (full_run.out_dir / "renders" / "frame000099.png").write_bytes(b"an earlier evaluation's picture")
     assert mod.main([str(full_run.out_dir), "--device", "cpu", "--no-progress"]) == 0
     after = json.loads((full_run.out_dir / "metrics.json").read_text())
     for key in ("ate_rmse_cm", "psnr_db", "depth_l1_cm", "frames"):
         assert after[key] == pytest.approx(before[key], rel=1e-6), key
+    assert sorted(p.name for p in (full_run.out_dir / "renders").iterdir()) == renders  # no stale picture
     assert mod.main([str(full_run.out_dir / "nope"), "--no-progress"]) == 2
 
 
@@ -233,3 +237,124 @@ def test_splatam_protocol_metrics(small_scene, full_run):
         expected.append(10 * np.log10(1.0 / mse))
     assert abs(metrics["splatam_psnr_db"] - float(np.mean(expected))) < 1e-3
     assert metrics["evaluated_frames"] == FRAMES
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _cli_scene_args(scene: Path) -> list[str]:
+    return ["--data", str(scene), "--device", "cpu", "--no-progress",
+            *(a for key in SCENE_KEYS for a in ("--set", key))]
+
+
+def test_rerunning_into_a_finished_folder_is_refused_before_any_work(small_scene, full_run, capsys):
+    """The README demo run twice: one line naming the folder and --resume / --overwrite, exit 2,
+    and the finished run's files (config.yaml, metrics, checkpoint, renders) as they were."""
+    from scripts_reconstruct import main
+
+    out = full_run.out_dir
+    before = _snapshot(out)
+    assert main(["--cfg", "default", "--out", str(out), *_cli_scene_args(small_scene)]) == 2
+    err = capsys.readouterr().err
+    assert f"output folder {out} already holds a run" in err and "--resume" in err and "--overwrite" in err, err
+    assert err.count("\n") == 1, err
+    assert _snapshot(out) == before
+
+
+def test_overwrite_clears_the_previous_run_and_nothing_else(small_scene, full_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "again"
+    shutil.copytree(full_run.out_dir, out)
+    (out / "renders" / "frame000099.png").write_bytes(b"stale")  # a picture no later evaluation writes
+    (out / "notes.txt").write_text("mine")
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match=r"holds files that no run wrote \(notes.txt\)"):
+        run_slam(small_config(small_scene), out, progress=False, overwrite=True)
+    assert _snapshot(out) == before
+    (out / "notes.txt").unlink()
+    partial = run_slam(small_config(small_scene, "mapping.iters=2"), out, progress=False, overwrite=True, stop_after=1)
+    assert partial.est_c2w.shape[0] == 1
+    # no stale metrics, maps, renders or later frames' targets: only what one frame of the new run wrote
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "config.yaml", "semantics"]
+    assert all(p.name == "instance000000.png" for p in (out / "semantics").iterdir())
+    assert "iters: 2" in (out / "config.yaml").read_text()
+
+
+def test_resume_with_fewer_frames_than_the_checkpoint_holds_is_refused(small_scene, full_run):
+    out = full_run.out_dir
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match=rf"{out / 'checkpoint.pt'} already holds {FRAMES} processed frames, more "
+                                         r"than --frames 3: resume with --frames 6 or more"):
+        run_slam(small_config(small_scene), out, progress=False, resume=True, max_frames=3)
+    assert _snapshot(out) == before
+
+
+@pytest.mark.parametrize("extra, differs", [
+    (["data.kind=replica"], "kind generated (checkpoint) vs replica (given)"),  # the same folder read as Replica
+    (["data.resize=[48,36]"], "resize None (checkpoint) vs [48, 36] (given)"),
+    (["data.scene_seed=4"], "scene_seed 3 (checkpoint) vs 4 (given)"),
+])
+def test_resume_with_other_data_is_refused_naming_what_differs(small_scene, full_run, extra, differs):
+    out = full_run.out_dir
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match=re.escape(f"{out / 'checkpoint.pt'}: written for other data than this resume "
+                                                   f"reads: ") + ".*" + re.escape(differs)):
+        run_slam(small_config(small_scene, *extra), out, progress=False, resume=True)
+    assert _snapshot(out) == before
+
+
+def test_resume_cli_with_another_datasets_config_is_one_line(small_scene, full_run, tmp_path, capsys):
+    """--cfg replica on a checkpoint of the generated scene (issue 19: PSNR 7.96 behind a warning)."""
+    import shutil
+
+    from scripts_reconstruct import main
+
+    other = tmp_path / "room"
+    shutil.copytree(small_scene, other)
+    (other / "scene.json").unlink()  # now a plain Replica-layout folder of another name
+    out = full_run.out_dir
+    before = _snapshot(out)
+    assert main(["--cfg", "replica", "--data", str(other), "--out", str(out), "--resume", "--device", "cpu",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "kind generated (checkpoint) vs replica (given)" in err, err
+    assert "name small (checkpoint) vs room (given)" in err, err
+    assert _snapshot(out) == before
+
+
+def test_evaluate_with_other_data_is_refused(small_scene, full_run, tmp_path, capsys):
+    import shutil
+
+    import scripts_evaluate as mod
+
+    moved = tmp_path / "elsewhere" / "small"  # a moved copy keeps its name: accepted
+    shutil.copytree(small_scene, moved)
+    other = tmp_path / "other"
+    shutil.copytree(small_scene, other)
+    before = _snapshot(full_run.out_dir)
+    assert mod.main([str(full_run.out_dir), "--data", str(other), "--device", "cpu", "--no-progress"]) == 2
+    assert "written for other data than this evaluate reads: name small (checkpoint) vs other" in capsys.readouterr().err
+    assert _snapshot(full_run.out_dir) == before
+    assert mod.main([str(full_run.out_dir), "--data", str(moved), "--device", "cpu", "--no-progress"]) == 0
+
+
+def test_the_run_records_its_data_and_gravity_and_levels_its_map(small_scene, full_run):
+    """checkpoint.pt carries the data identity and the generated scene's up direction; map.ply is
+    written levelled by it (Y up), so export_usd.py levels its stages the same way later."""
+    from stamics_warp.data import DatasetKind, LoadOptions, open_dataset
+    from stamics_warp.export import load_checkpoint_for_export
+    from stamics_warp.export.ply import _parse_header
+    from stamics_warp.gravity import UpSource, dataset_up
+
+    payload = torch.load(full_run.out_dir / "checkpoint.pt", weights_only=True)
+    assert payload["data"]["kind"] == "generated" and payload["data"]["name"] == small_scene.name
+    expected = dataset_up(open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions()))
+    up = load_checkpoint_for_export(full_run.out_dir).up
+    assert up.source is UpSource.GENERATED_SCENE
+    np.testing.assert_allclose(up.vector, expected.vector, atol=1e-12)
+    ply = full_run.out_dir / "map.ply"
+    comments = _parse_header(ply, ply.read_bytes()).comments
+    level = np.array(json.loads(next(c for c in comments if c.startswith("stamics_world_to_file ")).split(" ", 1)[1]))
+    np.testing.assert_allclose(level[:3, :3] @ up.vector, [0.0, 1.0, 0.0], atol=1e-9)

@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stamics_warp.atomic import write_text
 from stamics_warp.camera import Intrinsics
 from stamics_warp.data.labels import SceneLabels
 from stamics_warp.data.procedural import SCENE_CLASSES, LayoutSpec, RoomScene, build_room, lambert
@@ -317,7 +318,7 @@ def generate_scene(out_dir: str | Path, spec: SceneSpec = SceneSpec(), progress:
     scene.labels().save(out_dir / "labels.json")
     description = {"format": "stamics-generated-scene", "version": SCENE_FORMAT_VERSION, "mode": "procedural",
                    "spec": spec.to_json(), "room": scene.room.to_json()}
-    (out_dir / "scene.json").write_text(json.dumps(description, indent=1))
+    write_text(out_dir / "scene.json", json.dumps(description, indent=1))  # the completion marker, whole or absent
     return out_dir
 
 
@@ -463,5 +464,5 @@ def render_mesh_sequence(
     description = {"format": "stamics-generated-scene", "version": SCENE_FORMAT_VERSION, "mode": "mesh",
                    "mesh": str(mesh_path), "traj": str(traj_path), "start": start, "end": end, "stride": stride,
                    "noise": asdict(noise), "seed": seed, "depth_scale": depth_scale}
-    (out_dir / "scene.json").write_text(json.dumps(description, indent=1))
+    write_text(out_dir / "scene.json", json.dumps(description, indent=1))  # the completion marker, whole or absent
     return out_dir

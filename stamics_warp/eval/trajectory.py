@@ -26,6 +26,8 @@ from typing import Any, Union
 
 import numpy as np
 
+from stamics_warp.atomic import write_text
+
 PathLike = Union[str, "os.PathLike[str]"]
 
 #: Tolerance on |R^T R - I| (max abs entry) and |det R - 1| when writing poses to a TUM file.
@@ -292,8 +294,7 @@ def write_tum(path: PathLike, timestamps: Any, c2w: Any) -> None:
     for k in range(poses.shape[0]):
         values = [ts[k], *poses[k, :3, 3], *quats[k]]
         lines.append(" ".join(repr(float(v)) for v in values))
-    with open(path, "w", encoding="utf-8") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def read_tum(path: PathLike) -> tuple[np.ndarray, np.ndarray]:

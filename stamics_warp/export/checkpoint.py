@@ -9,23 +9,24 @@ import torch
 
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.gaussians import GaussianMap
-
-#: File the SLAM run writes in its output folder.
-CHECKPOINT_NAME = "checkpoint.pt"
+from stamics_warp.gravity import UpDirection
+from stamics_warp.run_folder import CHECKPOINT_NAME
 
 
 class ExportInputs(NamedTuple):
-    """A map and, for SLAM checkpoints, the estimated trajectory and its camera.
+    """A map and, for SLAM checkpoints, the estimated trajectory, its camera and the dataset's up.
 
     Attributes:
         gmap: the Gaussian map (CPU), at least one Gaussian.
         poses_c2w: [T, 4, 4] float64 estimated camera-to-world poses, or None.
         intrinsics: camera intrinsics, or None.
+        up: the up direction the dataset knew (stamics_warp.gravity.dataset_up), or None.
     """
 
     gmap: GaussianMap
     poses_c2w: np.ndarray | None
     intrinsics: Intrinsics | None
+    up: UpDirection | None = None
 
 
 def _poses(value, source: Path) -> np.ndarray | None:
@@ -69,7 +70,7 @@ def load_checkpoint_for_export(path: str | Path) -> ExportInputs:
         path: a SLAM output folder (holding ``checkpoint.pt``), a SLAM checkpoint file
             (``{"map": ..., "poses_c2w": ..., "intrinsics": ...}``), or a ``GaussianMap.save`` file.
     Returns:
-        ``(gmap, poses_c2w | None, intrinsics | None)`` as :class:`ExportInputs`.
+        ``(gmap, poses_c2w | None, intrinsics | None, up | None)`` as :class:`ExportInputs`.
     Raises:
         FileNotFoundError: the folder has no checkpoint, or the file does not exist.
         ValueError: unreadable or malformed checkpoint, or an empty map.
@@ -87,11 +88,13 @@ def load_checkpoint_for_export(path: str | Path) -> ExportInputs:
         raise ValueError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a stamics-warp checkpoint (got {type(state).__name__})")
+    up = None
     if "map" in state:
         gmap = GaussianMap.from_state_dict(state["map"], source=str(path))
         poses, intrinsics = _poses(state.get("poses_c2w"), path), _intrinsics(state.get("intrinsics"), path)
+        up = UpDirection.from_dict(state.get("up"), source=str(path))
     else:
         gmap, poses, intrinsics = GaussianMap.from_state_dict(state, source=str(path)), None, None
     if len(gmap) == 0:
         raise ValueError(f"{path}: the Gaussian map is empty, nothing to export")
-    return ExportInputs(gmap, poses, intrinsics)
+    return ExportInputs(gmap, poses, intrinsics, up)

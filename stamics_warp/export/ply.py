@@ -9,7 +9,11 @@ noted)::
 ``f_dc = (colour - 0.5) / SH_C0``, ``opacity`` is the logit, ``scale_*`` the log of the standard
 deviation (the same value three times: the map is isotropic), ``rot`` the identity quaternion
 with w first, normals zero. Class names travel in a ``comment stamics_class_names <json>``
-header line, instance names in ``comment stamics_instance_names <json>``. Reading and writing go through numpy structured arrays: no per-vertex Python.
+header line, instance names in ``comment stamics_instance_names <json>``. Positions are in the
+SLAM world frame, or levelled by ``PlyOptions.transform`` (the export's upright rotation: a PLY
+has no transform of its own), which then travels in ``comment stamics_world_to_file <json 4x4>``
+so that :func:`read_ply` returns the SLAM frame again. Reading and writing go through numpy
+structured arrays: no per-vertex Python.
 """
 from __future__ import annotations
 
@@ -22,11 +26,15 @@ import numpy as np
 import torch
 
 from stamics_warp import __version__
+from stamics_warp.atomic import atomic_path
+from stamics_warp.camera import validate_pose
 from stamics_warp.export._common import SH_C0, map_arrays, prepare_output_path
 from stamics_warp.gaussians import GaussianMap
 
 _CLASS_NAMES_COMMENT = "stamics_class_names"
 _INSTANCE_NAMES_COMMENT = "stamics_instance_names"
+_TRANSFORM_COMMENT = "stamics_world_to_file"
+_UP_SOURCE_COMMENT = "stamics_up_source"
 _NUM_SH_REST = 45  # degree-3 SH without the DC term: 15 coefficients x 3 colours
 
 # PLY scalar type names (both spellings of the spec) -> numpy little-endian base codes.
@@ -50,10 +58,17 @@ class PlyOptions:
             viewers built on it refuse files without them. Off makes the file about 3x smaller
             for viewers that read the SH degree from the header.
         include_semantics: write ``instance_id``, ``class_id`` and ``sem_*`` extra properties.
+        transform: [4, 4] rigid transform applied to the positions (e.g. the upright rotation of
+            :func:`stamics_warp.gravity.upright_transform`; translation in metres), recorded in
+            the header; None writes the SLAM world frame. Isotropic Gaussians need no rotation
+            of their own.
+        up_source: what ``transform`` levels by, recorded in the header (informative).
     """
 
     include_sh_rest: bool = True
     include_semantics: bool = True
+    transform: np.ndarray | None = None
+    up_source: str | None = None
 
 
 def _vertex_dtype(num_features: int, options: PlyOptions) -> np.dtype:
@@ -81,12 +96,17 @@ def export_ply(gmap: GaussianMap, path: str | Path, options: PlyOptions = PlyOpt
         ValueError: empty map, non-finite values, wrong suffix.
         PermissionError / NotADirectoryError / IsADirectoryError: the path cannot be written.
     """
+    transform = None
+    if options.transform is not None:
+        transform = np.array(options.transform, dtype=np.float64)
+        validate_pose(transform, "PlyOptions.transform")
     path = prepare_output_path(path, (".ply",))
     a = map_arrays(gmap, "export to PLY")
     n, c = a["means"].shape[0], a["features"].shape[1]
     vertices = np.zeros(n, dtype=_vertex_dtype(c, options))  # zeros: normals and f_rest
+    means = a["means"] if transform is None else _apply(transform, a["means"])
     for axis, name in enumerate("xyz"):
-        vertices[name] = a["means"][:, axis]
+        vertices[name] = means[:, axis]
     dc = (a["colors"] - 0.5) / SH_C0
     for k in range(3):
         vertices[f"f_dc_{k}"] = dc[:, k]
@@ -105,14 +125,23 @@ def export_ply(gmap: GaussianMap, path: str | Path, options: PlyOptions = PlyOpt
             # json.dumps escapes newlines, so the table always fits on one header line.
             names = json.dumps({str(k): v for k, v in sorted(table.items())}, ensure_ascii=True)
             header.append(f"comment {tag} {names}")
+    if transform is not None:
+        header.append(f"comment {_TRANSFORM_COMMENT} {json.dumps(transform.tolist())}")
+        if options.up_source:
+            header.append(f"comment {_UP_SOURCE_COMMENT} {json.dumps(options.up_source)}")
     header.append(f"element vertex {n}")
     for name in vertices.dtype.names:
         header.append(f"property {_NUMPY_TO_PLY[vertices.dtype[name].str[1:]]} {name}")
     header.append("end_header")
-    with open(path, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a failed write keeps the previous file
         f.write(("\n".join(header) + "\n").encode("ascii"))
         vertices.tofile(f)  # no intermediate bytes copy of the whole body
     return path
+
+
+def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """[N, 3] float32 points moved by a [4, 4] transform (in float64)."""
+    return (points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
 
 
 @dataclass
@@ -174,7 +203,9 @@ def read_ply(path: str | Path) -> GaussianMap:
 
     Anisotropic files are reduced to isotropic Gaussians with the geometric-mean scale; rotations
     and higher SH bands are dropped. ``instance_id``/``class_id``/``sem_*`` are read when present
-    (otherwise ids are -1 and there are no feature channels).
+    (otherwise ids are -1 and there are no feature channels). Where the file records the
+    transform its positions were written with (``stamics_world_to_file``), they are moved back
+    into the SLAM world frame (to float32 rounding).
 
     Args:
         path: a binary PLY file with a ``vertex`` element holding x, y, z, f_dc_0..2, opacity
@@ -225,6 +256,13 @@ def read_ply(path: str | Path) -> GaussianMap:
 
     tables: dict[str, dict[int, str]] = {_CLASS_NAMES_COMMENT: {}, _INSTANCE_NAMES_COMMENT: {}}
     for comment in header.comments:
+        if comment.startswith(_TRANSFORM_COMMENT + " "):
+            try:
+                transform = np.array(json.loads(comment[len(_TRANSFORM_COMMENT) + 1:]), dtype=np.float64)
+                validate_pose(transform, f"{_TRANSFORM_COMMENT} header comment")
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{path}: malformed {_TRANSFORM_COMMENT} header comment ({exc})") from None
+            means = _apply(np.linalg.inv(transform), means)
         for tag in tables:
             if comment.startswith(tag + " "):
                 try:

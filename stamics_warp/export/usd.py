@@ -3,7 +3,7 @@
 Stage layout (``/World`` is the default prim; ``<class>``/``<instance>`` are names made valid
 as USD identifiers)::
 
-    /World                                 Xform, kind=assembly; xform = root_transform
+    /World                                 Xform, kind=assembly; xform = root_transform (upright)
       Gaussians                            Xform, kind=group; class/instance name tables
         Instancers                         Xform, kind=group, purpose=proxy
           <class>                          Xform, kind=group, SemanticsLabelsAPI:class
@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from stamics_warp import __version__
+from stamics_warp.atomic import atomic_path
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.export._common import SH_C0, UpAxis, map_arrays, prepare_output_path
 from stamics_warp.gaussians import GaussianMap
@@ -69,7 +70,9 @@ class UsdLayoutOptions:
         include_instancers: write the PointInstancer hierarchy (semantics, DCC selection).
         include_splats: write the ParticleField3DGaussianSplat (native splat renderers).
         root_transform: [4, 4] rigid transform (translation in metres) authored on /World, e.g.
-            to turn a y-down SLAM world upright; the stored points stay in the SLAM world frame.
+            the upright rotation of :func:`stamics_warp.gravity.upright_transform` that turns the
+            y-down SLAM world upright; the stored points stay in the SLAM world frame.
+        up_source: what ``root_transform`` levels by, authored as ``stamics:upSource`` on /World.
         clipping_range_m: camera near/far planes in metres.
     """
 
@@ -77,6 +80,7 @@ class UsdLayoutOptions:
     include_instancers: bool = True
     include_splats: bool = True
     root_transform: np.ndarray | None = None
+    up_source: str | None = None
     clipping_range_m: tuple[float, float] = (0.01, 1000.0)
 
 
@@ -336,7 +340,8 @@ def export_usd(
             ``gmap.instance_names``, then ``instance_<id>``).
         ascii: text (usda) or binary (usdc) encoding; None: ``.usda`` is text, others binary.
         meters_per_unit: stage unit; every length is written as metres / meters_per_unit.
-        up_axis: stage up axis metadata (the data is not rotated; see ``options.root_transform``).
+        up_axis: stage up axis metadata (the data is not rotated; ``options.root_transform`` levels it,
+            see :func:`stamics_warp.export.export_scene`'s ``up``).
         fps: stage timeCodesPerSecond and framesPerSecond.
         options: layout choices.
     Returns:
@@ -391,6 +396,8 @@ def export_usd(
     if root is not None:
         root[:3, 3] *= unit
         world.AddTransformOp().Set(Gf.Matrix4d(root.T.tolist()))
+        if options.up_source:
+            _custom(world.GetPrim(), "stamics:upSource", Sdf.ValueTypeNames.String, str(options.up_source))
 
     gaussians_path = Sdf.Path("/World/Gaussians")
     gaussians = UsdGeom.Xform.Define(stage, gaussians_path).GetPrim()
@@ -426,12 +433,13 @@ def export_usd(
         stage.SetStartTimeCode(0.0)
         stage.SetEndTimeCode(float(len(poses) - 1))
 
-    try:
-        ok = stage.GetRootLayer().Export(str(path), args={"format": "usda" if is_text else "usdc"})
-    except Tf.ErrorException as exc:
-        raise OSError(f"{path}: failed to write USD stage ({exc})") from None
-    if not ok:
-        raise OSError(f"{path}: failed to write USD stage")
+    with atomic_path(path) as tmp:  # a failed write (a full disk) keeps the previous file
+        try:
+            ok = stage.GetRootLayer().Export(str(tmp), args={"format": "usda" if is_text else "usdc"})
+        except Tf.ErrorException as exc:
+            raise OSError(f"{path}: failed to write USD stage ({exc})") from None
+        if not ok:
+            raise OSError(f"{path}: failed to write USD stage")
     stale = Sdf.Layer.Find(str(path))
     if stale is not None:  # a stage opened on this file earlier in the process would show old data
         stale.Reload()

@@ -21,7 +21,6 @@ later merge is recorded in ``aliases`` rather than by rewriting files).
 from __future__ import annotations
 
 import json
-import os
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -31,15 +30,14 @@ import cv2
 import numpy as np
 import torch
 
+from stamics_warp.atomic import write_image, write_text
 from stamics_warp.data.frame import Frame
 from stamics_warp.data.labels import SceneLabels
+from stamics_warp.run_folder import ALIASES_NAME, TARGETS_DIR  # where a run keeps every frame's final target
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.config import SemanticsConfig
 from stamics_warp.semantics.frontend import SemanticFrontEnd
 
-#: Folder of the output where every frame's final target is written.
-TARGETS_DIR = "semantics"
-ALIASES_NAME = "aliases.json"
 #: Depth agreement (relative) a pixel of the map's render needs to vote in the association prior.
 PRIOR_DEPTH_TOLERANCE = 0.05
 #: Silhouette a pixel of the map's render needs to vote in the association prior.
@@ -99,14 +97,6 @@ def decode_id_image(data: torch.Tensor, source: str = "checkpoint") -> np.ndarra
     if img is None or img.ndim != 2:
         raise ValueError(f"{source}: a stored instance image is corrupt")
     return img.astype(np.int64)
-
-
-def write_png_atomic(path: Path, image: np.ndarray) -> None:
-    """Write a PNG through a temporary file in the same folder (never a half-written file)."""
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
 
 
 def resolve_alias(i: int, aliases: dict[int, int]) -> int:
@@ -334,14 +324,12 @@ class MapSemantics:
                 if changed:
                     self.changed.append(i)
             if self.folder is not None:
-                write_png_atomic(self.folder / f"instance{i:06d}.png", final.astype(np.uint16))
+                write_image(self.folder / f"instance{i:06d}.png", final.astype(np.uint16))
             gt = self._gt.pop(i, None)
             if gt is not None:
                 self._vote(final, gt)
         if merges and self.folder is not None:
-            tmp = self.folder / f".{ALIASES_NAME}.tmp"
-            tmp.write_text(json.dumps({str(k): v for k, v in sorted(self.aliases.items())}))
-            os.replace(tmp, self.folder / ALIASES_NAME)
+            write_text(self.folder / ALIASES_NAME, json.dumps({str(k): v for k, v in sorted(self.aliases.items())}))
 
     def _factor(self, small_shape: tuple[int, int]) -> int:
         return max(1, self._shape[1] // small_shape[1]) if self._shape is not None else 1

@@ -7,6 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stamics_warp.atomic import write_image
+
 
 def id_colour(ids: np.ndarray) -> np.ndarray:
     """Stable colour of every id (golden-ratio hue walk, so neighbours in id differ strongly).
@@ -109,6 +111,4 @@ def save_strip(path: str | Path, strip: np.ndarray) -> Path:
     """Write an RGB strip as PNG (creating the folder)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise OSError(f"could not write {path}")
-    return path
+    return write_image(path, cv2.cvtColor(strip, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
