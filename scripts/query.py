@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 import time
@@ -64,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     # a text query reads the instance table only (no torch: it answers in a fraction of a second);
     # the map is loaded for what needs it: pixels, CLIP, the render and the export
+    from stamics_warp.atomic import write_image, write_text
     from stamics_warp.semantics.query import load_instance_table, load_run, pixel_query, text_query
 
     t0 = time.perf_counter()
@@ -124,15 +124,9 @@ def main(argv: list[str] | None = None) -> int:
             from stamics_warp.semantics.query import best_view, highlight, render_instances
 
             frame = frame if frame is not None else best_view(run, ids[:1])
-            import cv2
-
             # at least 640 px across, so the names stay readable on small runs
             rendered, colour = render_instances(run, frame, args.device, width=max(640, run.intrinsics.width))
-            pic = highlight(colour, rendered, matches)
-            tmp = out / ".render.tmp.png"
-            if not cv2.imwrite(str(tmp), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR)):
-                raise OSError(f"could not write {out / 'render.png'}")
-            os.replace(tmp, out / "render.png")
+            write_image(out / "render.png", highlight(colour, rendered, matches)[..., ::-1])  # RGB -> BGR
             written.append("render.png")
         if not args.no_export:
             from stamics_warp.export import ExportFormat, export_scene
@@ -145,9 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         table = {"query": label, "view_frame": frame,
                  "matches": [{"id": m.instance.id, "name": m.instance.name, "score": m.score, "reason": m.reason,
                               "gaussians": m.instance.gaussians} for m in matches]}
-        tmp = out / ".matches.json.tmp"
-        tmp.write_text(json.dumps(table, indent=1))
-        os.replace(tmp, out / "matches.json")
+        write_text(out / "matches.json", json.dumps(table, indent=1))
         written.append("matches.json")
     except (OSError, ValueError) as exc:
         print(f"query: error: {exc}", file=sys.stderr)

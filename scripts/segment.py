@@ -22,11 +22,11 @@ import time
 import warnings
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stamics_warp.atomic import write_image, write_text  # noqa: E402
 from stamics_warp.config import ConfigError, load_config  # noqa: E402
 from stamics_warp.data import DatasetKind, LoadOptions, open_dataset  # noqa: E402
 from stamics_warp.semantics.config import SemanticsConfig  # noqa: E402
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> dict:
                 updated[sem.frame_index] = sem.instance_map
                 if namer is not None:
                     namer.resolve(sem.frame_index, sem.instance_map)
-                cv2.imwrite(str(out / "instances" / f"instance{sem.frame_index:06d}.png"), sem.instance_map.astype(np.uint16))
+                write_image(out / "instances" / f"instance{sem.frame_index:06d}.png", sem.instance_map.astype(np.uint16))
 
         for pos in range(n):
             frame = ds[pos]
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> dict:
                 namer.add_views(frame.index, sem.masks, sem.class_probs)
             per_frame[frame.index] = sem.instance_map
             if args.save_per_frame:
-                cv2.imwrite(str(out / "instances_per_frame" / f"instance{frame.index:06d}.png"), sem.instance_map.astype(np.uint16))
+                write_image(out / "instances_per_frame" / f"instance{frame.index:06d}.png", sem.instance_map.astype(np.uint16))
             if frame.instance_ids is not None:
                 gt_maps[frame.index] = frame.instance_ids
             if pos in strip_at:
@@ -154,9 +154,8 @@ def run(args: argparse.Namespace) -> dict:
         result["named_instances"] = sum(1 for n in names.values() if n.confidence >= cfg.naming.min_confidence)
         table = {str(i): {"name": n.word, "confidence": round(n.confidence, 4), "views": n.views,
                           "candidates": [[w, round(p, 4)] for w, p in n.top]} for i, n in sorted(names.items())}
-        (out / "names.json").write_text(json.dumps(table, indent=1))
-    with open(out / "metrics.json", "w") as fh:
-        json.dump(result, fh, indent=1, default=str)
+        write_text(out / "names.json", json.dumps(table, indent=1))
+    write_text(out / "metrics.json", json.dumps(result, indent=1, default=str))
 
     cols = sorted(strip_rgb)
     rows = [("per-frame labels", [per_frame[k] for k in cols]), ("consistency graph (S_updated)", [updated[k] for k in cols])]

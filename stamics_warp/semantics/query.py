@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from stamics_warp.run_folder import INSTANCES_NAME, TARGETS_DIR
 from stamics_warp.semantics.vocabulary import Vocabulary, normalise_term
 
 if TYPE_CHECKING:  # torch and the map load only where a query needs them: a text query runs without
@@ -33,7 +34,7 @@ if TYPE_CHECKING:  # torch and the map load only where a query needs them: a tex
     from stamics_warp.semantics.codes import InstanceCodes
 
 #: Where a run keeps its instance table.
-INSTANCE_TABLE = Path("semantics") / "instances.json"
+INSTANCE_TABLE = Path(TARGETS_DIR) / INSTANCES_NAME
 
 #: LERF's canonical negatives (Kerr et al. 2023) and its softmax temperature.
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
