@@ -12,9 +12,12 @@ After the sort, ``gather_sorted_gaussians`` copies what the per-pixel loops test
 Gaussian of a tile (centre, 1/sigma, opacity) into arrays in sorted order: the loops then read
 consecutive entries (cached lines) instead of chasing ``sorted_ids[k]`` into random ones.
 """
+import functools
+
 import warp as wp
 
-from stamics_warp.kernels.projection import alpha_extent_sq, tile_touched
+from stamics_warp.kernels.precision import float_types, kernel_module
+from stamics_warp.kernels.projection import make_footprint_funcs
 
 # Depth enters the sort key quantised to 2^-20 m (about 1 micrometre) over [0, 4096) m.
 DEPTH_KEY_SCALE = wp.constant(1048576.0)
@@ -25,42 +28,6 @@ DEPTH_KEY_MAX = wp.constant(4294967295.0)
 def num_overlaps(inclusive: wp.array(dtype=wp.int32), n: int):
     """M, the total number of Gaussian-tile overlaps (last entry of the inclusive scan)."""
     return inclusive[n - 1]
-
-
-@wp.kernel
-def emit_tile_keys(
-    depth: wp.array(dtype=float),  # [N]
-    xy: wp.array(dtype=wp.vec2),  # [N] screen-space centre
-    inv_sigma: wp.array(dtype=wp.vec2),  # [N]
-    opacity: wp.array(dtype=float),  # [N]
-    tile_rect: wp.array(dtype=wp.vec4i),  # [N]
-    tile_count: wp.array(dtype=wp.int32),  # [N] tiles of the rectangle the footprint reaches
-    inclusive: wp.array(dtype=wp.int32),  # [N] inclusive scan of tile_count
-    tiles_x: int,
-    tile_size: int,
-    min_alpha: float,
-    capacity: int,
-    keys: wp.array(dtype=wp.int64),  # [2 capacity] (radix sort scratch doubles it)
-    values: wp.array(dtype=wp.int32),  # [2 capacity]
-):
-    i = wp.tid()
-    n = tile_count[i]
-    if n == 0:
-        return
-    rect = tile_rect[i]
-    c = xy[i]
-    s = inv_sigma[i]
-    ext2 = alpha_extent_sq(opacity[i], min_alpha)  # as project_gaussians computed it
-    dq = wp.int64(wp.clamp(depth[i] * DEPTH_KEY_SCALE, 0.0, DEPTH_KEY_MAX))
-    k = inclusive[i] - n
-    for ty in range(rect[1], rect[3]):
-        for tx in range(rect[0], rect[2]):
-            if tile_touched(c[0], c[1], s[0], s[1], ext2, tx, ty, tile_size):
-                if k >= 0 and k < capacity:
-                    tile = wp.int64(ty * tiles_x + tx)
-                    keys[k] = (tile << wp.int64(32)) | dq
-                    values[k] = i
-                k += 1
 
 
 @wp.kernel
@@ -104,23 +71,81 @@ def tile_ranges_from_keys(
         tile_end[tile] = k + 1
 
 
-@wp.kernel
-def gather_sorted_gaussians(
-    sorted_ids: wp.array(dtype=wp.int32),  # [>= capacity] Gaussian of each sorted overlap
-    xy: wp.array(dtype=wp.vec2),  # [N]
-    inv_sigma: wp.array(dtype=wp.vec2),  # [N]
-    opacity: wp.array(dtype=float),  # [N]
-    inclusive: wp.array(dtype=wp.int32),  # [N]
-    n: int,
-    capacity: int,
-    sorted_geometry: wp.array(dtype=wp.vec4),  # [capacity] (u, v, 1/sx, 1/sy) per sorted overlap
-    sorted_opacity: wp.array(dtype=float),  # [capacity]
-):
-    k = wp.tid()
-    if k >= wp.min(num_overlaps(inclusive, n), capacity):
-        return  # padding: no tile range reaches it
-    g = sorted_ids[k]
-    c = xy[g]
-    s = inv_sigma[g]
-    sorted_geometry[k] = wp.vec4(c[0], c[1], s[0], s[1])
-    sorted_opacity[k] = opacity[g]
+@wp.func
+def depth_code(depth: float):
+    """The sort key's depth bits: depth quantised to 2^-20 m."""
+    return wp.int64(wp.clamp(depth * DEPTH_KEY_SCALE, 0.0, DEPTH_KEY_MAX))
+
+
+@functools.lru_cache(maxsize=None)
+def make_binning_kernels(scalar=wp.float32):
+    """(emit_tile_keys, gather_sorted_gaussians) in precision ``scalar`` (kernels/precision.py).
+
+    The keys are the same in both precisions (float64 depths are rounded to float32 first); the
+    other binning kernels hold no floating-point data and serve both."""
+    types = float_types(scalar)
+    vec2, vec4 = types.vec2, types.vec4
+    module = kernel_module(scalar)
+    tile_touched, alpha_extent_sq = make_footprint_funcs(scalar)
+
+    @wp.kernel(module=module)
+    def emit_tile_keys(
+        depth: wp.array(dtype=scalar),  # [N]
+        xy: wp.array(dtype=vec2),  # [N] screen-space centre
+        inv_sigma: wp.array(dtype=vec2),  # [N]
+        opacity: wp.array(dtype=scalar),  # [N]
+        tile_rect: wp.array(dtype=wp.vec4i),  # [N]
+        tile_count: wp.array(dtype=wp.int32),  # [N] tiles of the rectangle the footprint reaches
+        inclusive: wp.array(dtype=wp.int32),  # [N] inclusive scan of tile_count
+        tiles_x: int,
+        tile_size: int,
+        min_alpha: scalar,
+        capacity: int,
+        keys: wp.array(dtype=wp.int64),  # [2 capacity] (radix sort scratch doubles it)
+        values: wp.array(dtype=wp.int32),  # [2 capacity]
+    ):
+        i = wp.tid()
+        n = tile_count[i]
+        if n == 0:
+            return
+        rect = tile_rect[i]
+        c = xy[i]
+        s = inv_sigma[i]
+        ext2 = alpha_extent_sq(opacity[i], min_alpha)  # as project_gaussians computed it
+        dq = depth_code(wp.float32(depth[i]))
+        k = inclusive[i] - n
+        for ty in range(rect[1], rect[3]):
+            for tx in range(rect[0], rect[2]):
+                if tile_touched(c[0], c[1], s[0], s[1], ext2, tx, ty, tile_size):
+                    if k >= 0 and k < capacity:
+                        tile = wp.int64(ty * tiles_x + tx)
+                        keys[k] = (tile << wp.int64(32)) | dq
+                        values[k] = i
+                    k += 1
+
+    @wp.kernel(module=module)
+    def gather_sorted_gaussians(
+        sorted_ids: wp.array(dtype=wp.int32),  # [>= capacity] Gaussian of each sorted overlap
+        xy: wp.array(dtype=vec2),  # [N]
+        inv_sigma: wp.array(dtype=vec2),  # [N]
+        opacity: wp.array(dtype=scalar),  # [N]
+        inclusive: wp.array(dtype=wp.int32),  # [N]
+        n: int,
+        capacity: int,
+        sorted_geometry: wp.array(dtype=vec4),  # [capacity] (u, v, 1/sx, 1/sy) per sorted overlap
+        sorted_opacity: wp.array(dtype=scalar),  # [capacity]
+    ):
+        k = wp.tid()
+        if k >= wp.min(num_overlaps(inclusive, n), capacity):
+            return  # padding: no tile range reaches it
+        g = sorted_ids[k]
+        c = xy[g]
+        s = inv_sigma[g]
+        sorted_geometry[k] = vec4(c[0], c[1], s[0], s[1])
+        sorted_opacity[k] = opacity[g]
+
+    return emit_tile_keys, gather_sorted_gaussians
+
+
+# The float32 build, the renderer's, made at import (it joins this module's Warp module).
+emit_tile_keys, gather_sorted_gaussians = make_binning_kernels(wp.float32)

@@ -3,11 +3,22 @@ import functools
 
 import warp as wp
 
+from stamics_warp.kernels.precision import kernel_module
 
-@wp.kernel
-def one_minus(x: wp.array(dtype=float), y: wp.array(dtype=float)):
-    i = wp.tid()
-    y[i] = 1.0 - x[i]
+
+@functools.lru_cache(maxsize=None)
+def make_one_minus(scalar=wp.float32):
+    """The kernel y = 1 - x in precision ``scalar`` (kernels/precision.py)."""
+
+    @wp.kernel(module=kernel_module(scalar))
+    def one_minus(x: wp.array(dtype=scalar), y: wp.array(dtype=scalar)):
+        i = wp.tid()
+        y[i] = scalar(1.0) - x[i]
+
+    return one_minus
+
+
+one_minus = make_one_minus(wp.float32)  # the float32 build, made at import
 
 
 @functools.lru_cache(maxsize=None)

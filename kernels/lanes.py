@@ -13,9 +13,11 @@ import warp as wp
 _FULL = "0xffffffffu"
 
 
-@wp.func_native(f"""
+def _lane_sum_snippet(ctype: str) -> str:
+    """The butterfly sum over a warp's 32 lanes for C type ``ctype`` (float or double)."""
+    return f"""
 #if defined(__CUDA_ARCH__)
-    float v = x;
+    {ctype} v = x;
     v += __shfl_xor_sync({_FULL}, v, 16);
     v += __shfl_xor_sync({_FULL}, v, 8);
     v += __shfl_xor_sync({_FULL}, v, 4);
@@ -25,10 +27,23 @@ _FULL = "0xffffffffu"
 #else
     return x;
 #endif
-""")
+"""
+
+
+@wp.func_native(_lane_sum_snippet("float"))
 def lane_sum(x: float) -> float:
     """Sum of ``x`` over the lanes of the warp (every lane gets it)."""
     ...
+
+
+@wp.func_native(_lane_sum_snippet("double"))
+def lane_sum_float64(x: wp.float64) -> wp.float64:
+    """``lane_sum`` in float64 (the kernels' float64 build, kernels/precision.py)."""
+    ...
+
+
+# lane_sum of each precision, for the kernel factories
+LANE_SUM = {wp.float32: lane_sum, wp.float64: lane_sum_float64}
 
 
 @wp.func_native(f"""

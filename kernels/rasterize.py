@@ -2,8 +2,9 @@
 
 One thread per pixel; a block of threads is one tile (16x16 on the GPU), so the threads of a
 block read the same Gaussians. Colour and the C feature channels travel together as one vector
-of 3 + C floats: C and the tile size are fixed when the kernels are built
-(``make_rasterize_kernels(3 + C, tile, staged)``).
+of 3 + C floats: C, the tile size and the precision (float32, or float64 for gradcheck; see
+kernels/precision.py) are fixed when the kernels are built
+(``make_rasterize_kernels(3 + C, tile, staged, scalar)``).
 
 Forward, per pixel, over the tile's Gaussians sorted by depth:
     alpha_i = min(alpha_max, o_i exp(-((x-u_i)^2/sx_i^2 + (y-v_i)^2/sy_i^2) / 2)); skip if < min_alpha
@@ -28,7 +29,8 @@ import functools
 
 import warp as wp
 
-from stamics_warp.kernels.lanes import lane_any, lane_leader, lane_max, lane_sum
+from stamics_warp.kernels.lanes import LANE_SUM, lane_any, lane_leader, lane_max
+from stamics_warp.kernels.precision import float_types, kernel_module
 
 
 @wp.func
@@ -40,49 +42,67 @@ def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
     return wp.vec2i(tx * tile_size + local % tile_size, ty * tile_size + local // tile_size)
 
 
-@wp.func
-def pair_alpha(q: wp.vec4, opacity: float, fpx: float, fpy: float, alpha_max: float):
-    """Scaled offsets (dx, dy), the Gaussian's falloff, the raw and the clamped alpha at a pixel.
-
-    ``q`` is (u, v, 1/sx, 1/sy)."""
-    dx = (fpx - q[0]) * q[2]
-    dy = (fpy - q[1]) * q[3]
-    gauss = wp.exp(-0.5 * (dx * dx + dy * dy))
-    a_raw = opacity * gauss
-    return dx, dy, gauss, a_raw, wp.min(alpha_max, a_raw)
+def value_vector(num_channels: int, scalar=wp.float32):
+    """The Warp vector type of colour + features (3 + C values of ``scalar``), one per channel
+    count and precision."""
+    return _value_vector(num_channels, scalar)
 
 
 @functools.lru_cache(maxsize=None)
-def value_vector(num_channels: int):
-    """The Warp vector type of colour + features (3 + C floats), one per channel count."""
-    return wp.types.vector(length=num_channels, dtype=wp.float32)
+def _value_vector(num_channels: int, scalar):
+    float_types(scalar)
+    return wp.types.vector(length=num_channels, dtype=scalar)
 
 
-@functools.lru_cache(maxsize=None)
-def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False):
+def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
 
     ``staged`` builds the shared-memory form, launched with ``wp.launch_tiled(kernel,
     dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
-    ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``."""
-    vecF = value_vector(num_channels)
+    ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``. ``scalar``: wp.float32
+    (the renderer's) or wp.float64 (kernels/precision.py). Built once per set of arguments."""
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar)
+
+
+@functools.lru_cache(maxsize=None)
+def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar):
+    vecF = value_vector(num_channels, scalar)
+    types = float_types(scalar)
+    vec2, vec4 = types.vec2, types.vec4
+    lane_sum = LANE_SUM[scalar]
+    # float32: each kernel its own Warp module, the functions in this file's (as always);
+    # float64: the forward and backward of one build share a module, one compilation
+    func_module = kernel_module(scalar, f"stamics_warp.kernels.rasterize_float64_{num_channels}_{tile_size}"
+                                        f"_{'staged' if staged else 'per_pixel'}")
+    module = "unique" if func_module is None else func_module
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
     BLOCK = wp.constant(tile_size * tile_size)
     BATCH = wp.constant(tile_size * tile_size)  # Gaussians per shared-memory batch: one per thread
 
-    @wp.func
+    @wp.func(module=func_module)
+    def pair_alpha(q: vec4, opacity: scalar, fpx: scalar, fpy: scalar, alpha_max: scalar):
+        """Scaled offsets (dx, dy), the Gaussian's falloff, the raw and the clamped alpha at a pixel.
+
+        ``q`` is (u, v, 1/sx, 1/sy)."""
+        dx = (fpx - q[0]) * q[2]
+        dy = (fpy - q[1]) * q[3]
+        gauss = wp.exp(-scalar(0.5) * (dx * dx + dy * dy))
+        a_raw = opacity * gauss
+        return dx, dy, gauss, a_raw, wp.min(alpha_max, a_raw)
+
+    @wp.func(module=func_module)
     def pair_backward(
-        q: wp.vec4, dx: float, dy: float, gauss: float, a_raw: float, a: float, alpha_max: float,
-        val: vecF, d: float, T: float, behind: vecF, behind_d: float,
-        gC: vecF, gG: vecF, gD: float, gA: float, T_final: float,
+        q: vec4, dx: scalar, dy: scalar, gauss: scalar, a_raw: scalar, a: scalar, alpha_max: scalar,
+        val: vecF, d: scalar, T: scalar, behind: vecF, behind_d: scalar,
+        gC: vecF, gG: vecF, gD: scalar, gA: scalar, T_final: scalar,
     ):
         """One used Gaussian-pixel pair of the backward, walking back to front.
 
         Returns T, behind, behind_d updated past this Gaussian and its gradients (colour and
         features, depth, opacity, centre, sigma). ``gG`` is ``gC`` as the geometry sees it (the
         feature channels zeroed when their loss must not move the Gaussians)."""
-        inv_om = 1.0 / (1.0 - a)  # the one division per used Gaussian-pixel pair
+        inv_om = scalar(1.0) / (scalar(1.0) - a)  # the one division per used Gaussian-pixel pair
         T_in = T * inv_om  # transmittance in front of this Gaussian
         w = a * T_in
         g_val = w * gC
@@ -90,22 +110,22 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         # d C / d alpha_i = T_i c_i - behind_i / (1 - alpha_i); A = 1 - T_final
         g_a = wp.dot(T_in * val - behind * inv_om, gG) + (T_in * d - behind_d * inv_om) * gD
         g_a += gA * T_final * inv_om
-        g_o = float(0.0)
-        g_xy = wp.vec2()
-        g_s = wp.vec2()
+        g_o = scalar(0.0)
+        g_xy = vec2()
+        g_s = vec2()
         if a_raw <= alpha_max:  # clamped: alpha does not depend on the Gaussian there
             g_o = g_a * gauss
             g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
-            g_xy = wp.vec2(g_q * dx * q[2], g_q * dy * q[3])
-            g_s = wp.vec2(g_q * dx * dx * q[2], g_q * dy * dy * q[3])  # d loss / d sigma
+            g_xy = vec2(g_q * dx * q[2], g_q * dy * q[3])
+            g_s = vec2(g_q * dx * dx * q[2], g_q * dy * dy * q[3])  # d loss / d sigma
         return T_in, behind + w * val, behind_d + w * d, g_val, g_d, g_o, g_xy, g_s
 
-    @wp.func
+    @wp.func(module=func_module)
     def write_pair_gradients(
         used: int, g: int, want_appearance: int,
-        g_val: vecF, g_d: float, g_o: float, g_xy: wp.vec2, g_s: wp.vec2,
-        grad_xy: wp.array(dtype=wp.vec2), grad_sigma: wp.array(dtype=wp.vec2), grad_depth: wp.array(dtype=float),
-        grad_opacity: wp.array(dtype=float), grad_vals: wp.array(dtype=vecF),
+        g_val: vecF, g_d: scalar, g_o: scalar, g_xy: vec2, g_s: vec2,
+        grad_xy: wp.array(dtype=vec2), grad_sigma: wp.array(dtype=vec2), grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array(dtype=vecF),
     ):
         """Sum a Gaussian's gradients over the warp's lanes and let one lane add them.
 
@@ -113,8 +133,8 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         if lane_any(used) == 0:
             return
         g_d = lane_sum(g_d)
-        g_xy = wp.vec2(lane_sum(g_xy[0]), lane_sum(g_xy[1]))
-        g_s = wp.vec2(lane_sum(g_s[0]), lane_sum(g_s[1]))
+        g_xy = vec2(lane_sum(g_xy[0]), lane_sum(g_xy[1]))
+        g_s = vec2(lane_sum(g_s[0]), lane_sum(g_s[1]))
         if want_appearance != 0:
             g_o = lane_sum(g_o)
             for ch in range(NUM_CHANNELS):
@@ -127,11 +147,11 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                 wp.atomic_add(grad_opacity, g, g_o)
                 wp.atomic_add(grad_vals, g, g_val)
 
-    @wp.func
+    @wp.func(module=func_module)
     def store_pixel(
-        pix: int, acc: vecF, acc_d: float, acc_d2: float, T: float, last: int,
-        out_values: wp.array(dtype=vecF), out_depth: wp.array(dtype=float), out_depth_sq: wp.array(dtype=float),
-        out_transmittance: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
+        pix: int, acc: vecF, acc_d: scalar, acc_d2: scalar, T: scalar, last: int,
+        out_values: wp.array(dtype=vecF), out_depth: wp.array(dtype=scalar), out_depth_sq: wp.array(dtype=scalar),
+        out_transmittance: wp.array(dtype=scalar), out_last: wp.array(dtype=wp.int32),
     ):
         """The forward's results of one pixel."""
         out_values[pix] = acc
@@ -140,28 +160,28 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         out_transmittance[pix] = T
         out_last[pix] = last
 
-    @wp.func
+    @wp.func(module=func_module)
     def geometry_view(gC: vecF, feature_geometry: int):
         """The pixel's value gradient as the geometry gradients see it: the colour channels, and
         the feature channels unless ``feature_geometry`` is 0."""
         gG = gC
         if feature_geometry == 0:
             for ch in range(3, NUM_CHANNELS):
-                gG[ch] = 0.0
+                gG[ch] = scalar(0.0)
         return gG
 
-    @wp.func
+    @wp.func(module=func_module)
     def load_pixel_gradients(
-        inside: bool, pix: int, start: int, out_transmittance: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
-        grad_values: wp.array(dtype=vecF), grad_depth_img: wp.array(dtype=float), grad_alpha_img: wp.array(dtype=float),
+        inside: bool, pix: int, start: int, out_transmittance: wp.array(dtype=scalar), out_last: wp.array(dtype=wp.int32),
+        grad_values: wp.array(dtype=vecF), grad_depth_img: wp.array(dtype=scalar), grad_alpha_img: wp.array(dtype=scalar),
     ):
         """What the backward starts a pixel from: final T, one past its last Gaussian, and the
         loss gradients of its colour + features, depth and silhouette (nothing outside the image)."""
-        T_final = float(1.0)
+        T_final = scalar(1.0)
         last = start
         gC = vecF()
-        gD = float(0.0)
-        gA = float(0.0)
+        gD = scalar(0.0)
+        gA = scalar(0.0)
         if inside:
             T_final = out_transmittance[pix]
             last = out_last[pix]
@@ -170,28 +190,27 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             gA = grad_alpha_img[pix]
         return T_final, last, gC, gD, gA
 
-    @wp.kernel(module="unique")
     def rasterize_forward(
         tile_start: wp.array(dtype=wp.int32),  # [tiles]
         tile_end: wp.array(dtype=wp.int32),  # [tiles]
         sorted_ids: wp.array(dtype=wp.int32),  # [M]
         # [M] in sorted order (binning.gather_sorted_gaussians): (u, v, 1/sx, 1/sy), the inverse
         # screen-space std so that the per-pixel loops multiply instead of dividing
-        sorted_geometry: wp.array(dtype=wp.vec4),
-        sorted_opacity: wp.array(dtype=float),  # [M]
-        depth: wp.array(dtype=float),  # [N]
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),  # [M]
+        depth: wp.array(dtype=scalar),  # [N]
         values: wp.array(dtype=vecF),  # [N] colour + features
         width: int,
         height: int,
         tiles_x: int,
-        min_alpha: float,
-        alpha_max: float,
-        t_eps: float,
+        min_alpha: scalar,
+        alpha_max: scalar,
+        t_eps: scalar,
         # outputs, [H * W]
         out_values: wp.array(dtype=vecF),
-        out_depth: wp.array(dtype=float),
-        out_depth_sq: wp.array(dtype=float),
-        out_transmittance: wp.array(dtype=float),
+        out_depth: wp.array(dtype=scalar),
+        out_depth_sq: wp.array(dtype=scalar),
+        out_transmittance: wp.array(dtype=scalar),
         out_last: wp.array(dtype=wp.int32),
     ):
         tid = wp.tid()
@@ -200,12 +219,12 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         if p[0] >= width or p[1] >= height:
             return
         pix = p[1] * width + p[0]
-        fpx = float(p[0])
-        fpy = float(p[1])
-        T = float(1.0)
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
+        T = scalar(1.0)
         acc = vecF()
-        acc_d = float(0.0)
-        acc_d2 = float(0.0)
+        acc_d = scalar(0.0)
+        acc_d2 = scalar(0.0)
         start = tile_start[tile]
         end = tile_end[tile]
         last = start
@@ -213,7 +232,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             dx, dy, gauss, a_raw, a = pair_alpha(sorted_geometry[k], sorted_opacity[k], fpx, fpy, alpha_max)
             if a < min_alpha:
                 continue
-            T_next = T * (1.0 - a)
+            T_next = T * (scalar(1.0) - a)
             if T_next < t_eps:
                 break
             g = sorted_ids[k]
@@ -226,31 +245,30 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             last = k + 1
         store_pixel(pix, acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq, out_transmittance, out_last)
 
-    @wp.kernel(module="unique", enable_backward=False)
     def rasterize_backward(
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
-        sorted_geometry: wp.array(dtype=wp.vec4),
-        sorted_opacity: wp.array(dtype=float),
-        depth: wp.array(dtype=float),
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),
+        depth: wp.array(dtype=scalar),
         values: wp.array(dtype=vecF),
         width: int,
         height: int,
         tiles_x: int,
-        min_alpha: float,
-        alpha_max: float,
+        min_alpha: scalar,
+        alpha_max: scalar,
         want_appearance: int,  # 0: skip colour/feature/opacity gradients (tracking needs none)
         feature_geometry: int,  # 0: the feature channels' gradients do not reach the geometry
-        out_transmittance: wp.array(dtype=float),  # [H * W] final T
+        out_transmittance: wp.array(dtype=scalar),  # [H * W] final T
         out_last: wp.array(dtype=wp.int32),  # [H * W] one past the last Gaussian used
         grad_values: wp.array(dtype=vecF),  # [H * W] d loss / d (colour, features)
-        grad_depth_img: wp.array(dtype=float),  # [H * W]
-        grad_alpha_img: wp.array(dtype=float),  # [H * W] d loss / d silhouette
+        grad_depth_img: wp.array(dtype=scalar),  # [H * W]
+        grad_alpha_img: wp.array(dtype=scalar),  # [H * W] d loss / d silhouette
         # outputs, [N], accumulated with atomics
-        grad_xy: wp.array(dtype=wp.vec2),
-        grad_sigma: wp.array(dtype=wp.vec2),
-        grad_depth: wp.array(dtype=float),
-        grad_opacity: wp.array(dtype=float),
+        grad_xy: wp.array(dtype=vec2),
+        grad_sigma: wp.array(dtype=vec2),
+        grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar),
         grad_vals: wp.array(dtype=vecF),
     ):
         # The lanes of a CUDA warp walk the same Gaussians in lockstep (no early exit: pixels
@@ -261,24 +279,24 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         inside = p[0] < width and p[1] < height
         start = tile_start[tile]
         pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
-        fpx = float(p[0])
-        fpy = float(p[1])
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
         gG = geometry_view(gC, feature_geometry)
         T = T_final
         behind = vecF()  # sum over later Gaussians of w_j c_j
-        behind_d = float(0.0)
+        behind_d = scalar(0.0)
         k = lane_max(last) - 1
         while k >= start:
             q = sorted_geometry[k]
             dx, dy, gauss, a_raw, a = pair_alpha(q, sorted_opacity[k], fpx, fpy, alpha_max)
             used = k < last and a >= min_alpha
             g_val = vecF()
-            g_d = float(0.0)
-            g_o = float(0.0)
-            g_xy = wp.vec2()
-            g_s = wp.vec2()
+            g_d = scalar(0.0)
+            g_o = scalar(0.0)
+            g_xy = vec2()
+            g_s = vec2()
             g = sorted_ids[k]
             if used:
                 T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
@@ -288,25 +306,24 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
                                  grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
 
-    @wp.kernel(module="unique")
     def rasterize_forward_staged(
         tile_start: wp.array(dtype=wp.int32),
         tile_end: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
-        sorted_geometry: wp.array(dtype=wp.vec4),
-        sorted_opacity: wp.array(dtype=float),
-        depth: wp.array(dtype=float),
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),
+        depth: wp.array(dtype=scalar),
         values: wp.array(dtype=vecF),
         width: int,
         height: int,
         tiles_x: int,
-        min_alpha: float,
-        alpha_max: float,
-        t_eps: float,
+        min_alpha: scalar,
+        alpha_max: scalar,
+        t_eps: scalar,
         out_values: wp.array(dtype=vecF),
-        out_depth: wp.array(dtype=float),
-        out_depth_sq: wp.array(dtype=float),
-        out_transmittance: wp.array(dtype=float),
+        out_depth: wp.array(dtype=scalar),
+        out_depth_sq: wp.array(dtype=scalar),
+        out_transmittance: wp.array(dtype=scalar),
         out_last: wp.array(dtype=wp.int32),
     ):
         # Every thread of the block reaches every tile operation (a collective): pixels outside
@@ -314,12 +331,12 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         tile, j = wp.tid()
         p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
         inside = p[0] < width and p[1] < height
-        fpx = float(p[0])
-        fpy = float(p[1])
-        T = float(1.0)
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
+        T = scalar(1.0)
         acc = vecF()
-        acc_d = float(0.0)
-        acc_d2 = float(0.0)
+        acc_d = scalar(0.0)
+        acc_d2 = scalar(0.0)
         start = tile_start[tile]
         end = tile_end[tile]
         last = start
@@ -341,7 +358,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                     dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
                     if a < min_alpha:
                         continue
-                    T_next = T * (1.0 - a)
+                    T_next = T * (scalar(1.0) - a)
                     if T_next < t_eps:
                         done = 1
                         break
@@ -357,30 +374,29 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
             store_pixel(p[1] * width + p[0], acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq,
                         out_transmittance, out_last)
 
-    @wp.kernel(module="unique", enable_backward=False)
     def rasterize_backward_staged(
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
-        sorted_geometry: wp.array(dtype=wp.vec4),
-        sorted_opacity: wp.array(dtype=float),
-        depth: wp.array(dtype=float),
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),
+        depth: wp.array(dtype=scalar),
         values: wp.array(dtype=vecF),
         width: int,
         height: int,
         tiles_x: int,
-        min_alpha: float,
-        alpha_max: float,
+        min_alpha: scalar,
+        alpha_max: scalar,
         want_appearance: int,
         feature_geometry: int,
-        out_transmittance: wp.array(dtype=float),
+        out_transmittance: wp.array(dtype=scalar),
         out_last: wp.array(dtype=wp.int32),
         grad_values: wp.array(dtype=vecF),
-        grad_depth_img: wp.array(dtype=float),
-        grad_alpha_img: wp.array(dtype=float),
-        grad_xy: wp.array(dtype=wp.vec2),
-        grad_sigma: wp.array(dtype=wp.vec2),
-        grad_depth: wp.array(dtype=float),
-        grad_opacity: wp.array(dtype=float),
+        grad_depth_img: wp.array(dtype=scalar),
+        grad_alpha_img: wp.array(dtype=scalar),
+        grad_xy: wp.array(dtype=vec2),
+        grad_sigma: wp.array(dtype=vec2),
+        grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar),
         grad_vals: wp.array(dtype=vecF),
     ):
         # The block walks back from the last Gaussian any of its pixels used, BATCH at a time
@@ -390,14 +406,14 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
         inside = p[0] < width and p[1] < height
         start = tile_start[tile]
         pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
-        fpx = float(p[0])
-        fpy = float(p[1])
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
         gG = geometry_view(gC, feature_geometry)
         T = T_final
         behind = vecF()
-        behind_d = float(0.0)
+        behind_d = scalar(0.0)
         hi = wp.tile_max(wp.tile(last))[0]
         while hi > start:
             lo = wp.max(start, hi - BATCH)
@@ -412,10 +428,10 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                 dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
                 used = lo + i < last and a >= min_alpha
                 g_val = vecF()
-                g_d = float(0.0)
-                g_o = float(0.0)
-                g_xy = wp.vec2()
-                g_s = wp.vec2()
+                g_d = scalar(0.0)
+                g_o = scalar(0.0)
+                g_xy = vec2()
+                g_s = vec2()
                 g = ids[i]
                 if used:
                     T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
@@ -425,6 +441,8 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
                                      grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             hi = lo
 
-    if staged:
-        return vecF, rasterize_forward_staged, rasterize_backward_staged
-    return vecF, rasterize_forward, rasterize_backward
+    # Only the chosen form becomes kernels: the other would join the float64 build's module and
+    # double its compilation (float32's kernels each have their own module, built on launch).
+    forward, backward = (rasterize_forward_staged, rasterize_backward_staged) if staged else (rasterize_forward,
+                                                                                           rasterize_backward)
+    return vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False)

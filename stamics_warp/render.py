@@ -5,21 +5,28 @@ final transmittance and the depth second moment in one pass. Gradients flow to m
 opacity logits, colours, features and the world-to-camera pose, either through
 ``torch.autograd`` (``RasterizeFunction``) or through a ``wp.Tape`` (``rasterize_warp``); both
 run the same explicit backward kernels.
+
+The kernels exist in float32, the renderer's precision, and float64: float64 inputs render in
+float64 throughout, so that ``torch.autograd.gradcheck`` can check the backward kernels
+against finite differences. The backward is not itself differentiable: a second derivative
+through a render raises (``retain_graph`` is supported, ``create_graph`` only to first order).
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import TypeVar
 
 import torch
 import warp as wp
 
 from stamics_warp.camera import Intrinsics, validate_pose
-from stamics_warp.kernels.elementwise import make_accumulate_kernel, one_minus
-from stamics_warp.kernels.binning import emit_tile_keys, gather_sorted_gaussians, pad_tile_keys, tile_ranges_from_keys
-from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, project_gaussians, project_gaussians_backward, sum_pose_slots
+from stamics_warp.kernels.elementwise import make_accumulate_kernel, make_one_minus
+from stamics_warp.kernels.binning import make_binning_kernels, pad_tile_keys, tile_ranges_from_keys
+from stamics_warp.kernels.precision import float_types
+from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, make_projection_kernels
 from stamics_warp.kernels.rasterize import make_rasterize_kernels, value_vector
 
 
@@ -136,14 +143,43 @@ def warp_device(device: torch.device) -> str:
     raise ValueError(f"unsupported device {device}: the renderer runs on 'cpu' and 'cuda'")
 
 
+# The renderer's precisions: torch dtype -> Warp scalar type.
+TORCH_TO_WARP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
+
+
+def _build_precision_kernels(scalar) -> SimpleNamespace:
+    """The projection, binning and element-wise kernels of precision ``scalar``. They are built
+    together: the float64 ones share one Warp module, which a kernel added after its first
+    launch would make compile again."""
+    project, project_backward, sum_slots = make_projection_kernels(scalar)
+    emit, gather = make_binning_kernels(scalar)
+    return SimpleNamespace(types=float_types(scalar), project_gaussians=project, project_gaussians_backward=project_backward,
+                           sum_pose_slots=sum_slots, emit_tile_keys=emit, gather_sorted_gaussians=gather,
+                           one_minus=make_one_minus(scalar))
+
+
+_PRECISION_KERNELS = {wp.float32: _build_precision_kernels(wp.float32)}  # float64 on its first render
+
+
+def precision_kernels(scalar) -> SimpleNamespace:
+    """The non-compositing kernels and the Warp types of precision ``scalar`` (wp.float32 or
+    wp.float64); float64's are built on first use."""
+    kernels = _PRECISION_KERNELS.get(scalar)
+    if kernels is None:
+        kernels = _PRECISION_KERNELS[scalar] = _build_precision_kernels(scalar)
+    return kernels
+
+
 # --------------------------------------------------------------------------------------------
 # the Warp-level core, shared by the torch and Tape fronts
 # --------------------------------------------------------------------------------------------
 class RasterState:
     """Forward results and the intermediates the backward needs, as Warp arrays."""
 
-    def __init__(self, intrinsics: Intrinsics, settings: RenderSettings, num_channels: int, device: str):
+    def __init__(self, intrinsics: Intrinsics, settings: RenderSettings, num_channels: int, device: str, scalar=wp.float32):
         self.intrinsics = intrinsics
+        self.scalar = scalar  # wp.float32 or wp.float64: the precision of every floating-point array
+        self.kernels = precision_kernels(scalar)
         self.settings = settings
         self.num_channels = num_channels
         self.device = device
@@ -239,7 +275,6 @@ def _array(pool: dict[str, wp.array] | None, name: str, size: int, dtype, device
 
     ``zero=False`` is for buffers a kernel overwrites entirely: clearing them would be one more
     launch per render."""
-    dtype = wp.float32 if dtype is float else dtype  # what a float array reports as its dtype
     if pool is not None:
         a = pool.get(name)
         if a is not None and a.shape == (size,) and a.dtype == dtype and str(a.device) == device:
@@ -253,7 +288,7 @@ def _array(pool: dict[str, wp.array] | None, name: str, size: int, dtype, device
 
 
 def raster_forward(
-    means: wp.array,  # [N] vec3
+    means: wp.array,  # [N] vec3 (vec3d in float64)
     log_radii: wp.array,  # [N]
     opacity_logits: wp.array,  # [N]
     values: wp.array,  # [N] vecF (colour + features)
@@ -265,11 +300,14 @@ def raster_forward(
 ) -> RasterState:
     """Project, bin, sort and composite. Returns the state holding outputs and intermediates.
 
+    The precision is that of ``means`` (float32 or float64; the other inputs must share it).
     Without ``budget`` the sort buffers are sized by the exact intersection count (one host
     sync); with one, by its capacity (see ``IntersectionBudget``)."""
     device = str(means.device)
-    st = RasterState(intrinsics, settings, values.dtype._length_, device)
-    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile, st.staged)
+    scalar = means.dtype._wp_scalar_type_
+    st = RasterState(intrinsics, settings, values.dtype._length_, device, scalar)
+    kern, types = st.kernels, st.kernels.types
+    vecF, fwd, _ = make_rasterize_kernels(values.dtype._length_, st.tile, st.staged, scalar)
     st.means, st.log_radii, st.opacity_logits, st.values, st.w2c = means, log_radii, opacity_logits, values, w2c
     n = means.shape[0]
     K = intrinsics
@@ -277,10 +315,10 @@ def raster_forward(
     # outputs, which carry their own gradients)
     pool = budget.buffers if budget is not None and not outputs_require_grad else None
     st.pool = pool
-    st.xy = _array(pool, "xy", n, wp.vec2, device, zero=False)
-    st.inv_sigma = _array(pool, "inv_sigma", n, wp.vec2, device, zero=False)
-    st.depth = _array(pool, "depth", n, float, device, zero=False)
-    st.opacity = _array(pool, "opacity", n, float, device, zero=False)
+    st.xy = _array(pool, "xy", n, types.vec2, device, zero=False)
+    st.inv_sigma = _array(pool, "inv_sigma", n, types.vec2, device, zero=False)
+    st.depth = _array(pool, "depth", n, scalar, device, zero=False)
+    st.opacity = _array(pool, "opacity", n, scalar, device, zero=False)
     st.tile_rect = _array(pool, "tile_rect", n, wp.vec4i, device, zero=False)
     st.tile_count = _array(pool, "tile_count", n, wp.int32, device, zero=False)
     num_tiles = st.tiles_x * st.tiles_y
@@ -289,7 +327,7 @@ def raster_forward(
     capacity = 0
     if n > 0:
         wp.launch(
-            project_gaussians, dim=n,
+            kern.project_gaussians, dim=n,
             inputs=[means, log_radii, opacity_logits, w2c, K.fx, K.fy, K.cx, K.cy, K.width, K.height,
                     st.tiles_x, st.tiles_y, st.tile, settings.near, settings.min_alpha, settings.screen_dilation],
             outputs=[st.xy, st.inv_sigma, st.depth, st.opacity, st.tile_rect, st.tile_count],
@@ -310,7 +348,7 @@ def raster_forward(
     st.sorted_ids = _array(pool, "sorted_ids", max(2 * capacity, 1), wp.int32, device, zero=False)
     if capacity > 0:
         keys = _array(pool, "keys", 2 * capacity, wp.int64, device, zero=False)
-        wp.launch(emit_tile_keys, dim=n, inputs=[st.depth, st.xy, st.inv_sigma, st.opacity, st.tile_rect, st.tile_count,
+        wp.launch(kern.emit_tile_keys, dim=n, inputs=[st.depth, st.xy, st.inv_sigma, st.opacity, st.tile_rect, st.tile_count,
                                                  inclusive, st.tiles_x, st.tile, settings.min_alpha, capacity],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
         tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
@@ -321,22 +359,22 @@ def raster_forward(
         wp.utils.radix_sort_pairs(keys, st.sorted_ids, capacity, 0, 32 + tile_bits)
         wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity],
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
-    st.sorted_geometry = _array(pool, "sorted_geometry", max(capacity, 1), wp.vec4, device, zero=False)
-    st.sorted_opacity = _array(pool, "sorted_opacity", max(capacity, 1), float, device, zero=False)
+    st.sorted_geometry = _array(pool, "sorted_geometry", max(capacity, 1), types.vec4, device, zero=False)
+    st.sorted_opacity = _array(pool, "sorted_opacity", max(capacity, 1), scalar, device, zero=False)
     if capacity > 0:
-        wp.launch(gather_sorted_gaussians, dim=capacity,
+        wp.launch(kern.gather_sorted_gaussians, dim=capacity,
                   inputs=[st.sorted_ids, st.xy, st.inv_sigma, st.opacity, inclusive, n, capacity],
                   outputs=[st.sorted_geometry, st.sorted_opacity], device=device, record_tape=False)
     p = K.width * K.height
     # every pixel is written (the arrays are exactly H * W)
     if outputs_require_grad:  # Tape outputs carry their own gradient arrays: never pooled
         st.out_values = wp.empty(p, dtype=vecF, device=device, requires_grad=True)
-        st.out_depth = wp.empty(p, dtype=float, device=device, requires_grad=True)
+        st.out_depth = wp.empty(p, dtype=scalar, device=device, requires_grad=True)
     else:
         st.out_values = _array(pool, f"out_values{st.num_channels}", p, vecF, device, zero=False)
-        st.out_depth = _array(pool, "out_depth", p, float, device, zero=False)
-    st.out_depth_sq = _array(pool, "out_depth_sq", p, float, device, zero=False)
-    st.out_transmittance = _array(pool, "out_transmittance", p, float, device, zero=False)
+        st.out_depth = _array(pool, "out_depth", p, scalar, device, zero=False)
+    st.out_depth_sq = _array(pool, "out_depth_sq", p, scalar, device, zero=False)
+    st.out_transmittance = _array(pool, "out_transmittance", p, scalar, device, zero=False)
     st.out_last = _array(pool, "out_last", p, wp.int32, device, zero=False)
     _launch_raster(
         st, fwd,
@@ -373,7 +411,8 @@ def raster_backward(
     feature and opacity gradients at zero (tracking needs only geometry) and skips their work.
     """
     device = st.device
-    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged)
+    kern, types = st.kernels, st.kernels.types
+    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar)
     n = st.means.shape[0]
     K = st.intrinsics
     drawn = n > 0 and st.capacity > 0
@@ -382,18 +421,18 @@ def raster_backward(
     pool = st.pool
     out = {
         "values": _array(pool, f"grad_values{st.num_channels}", n, vecF, device, zero=True),
-        "means": _array(pool, "grad_means", n, wp.vec3, device, zero=not drawn),
-        "log_radii": _array(pool, "grad_log_radii", n, float, device, zero=not drawn),
-        "opacity_logits": _array(pool, "grad_opacity_logits", n, float, device, zero=not drawn),
-        "w2c": _array(pool, "grad_w2c", 1, wp.mat44, device, zero=True),
+        "means": _array(pool, "grad_means", n, types.vec3, device, zero=not drawn),
+        "log_radii": _array(pool, "grad_log_radii", n, st.scalar, device, zero=not drawn),
+        "opacity_logits": _array(pool, "grad_opacity_logits", n, st.scalar, device, zero=not drawn),
+        "w2c": _array(pool, "grad_w2c", 1, types.mat44, device, zero=True),
     }
     if not drawn:
         return out
-    g_xy = _array(pool, "grad_xy", n, wp.vec2, device, zero=True)
-    g_sigma = _array(pool, "grad_sigma", n, wp.vec2, device, zero=True)
-    g_depth = _array(pool, "grad_depth", n, float, device, zero=True)
-    g_opacity = _array(pool, "grad_opacity", n, float, device, zero=True)
-    pose_partial = _array(pool, "pose_partial", int(POSE_GRAD_SLOTS) if want_pose else 1, wp.mat44, device, zero=True)
+    g_xy = _array(pool, "grad_xy", n, types.vec2, device, zero=True)
+    g_sigma = _array(pool, "grad_sigma", n, types.vec2, device, zero=True)
+    g_depth = _array(pool, "grad_depth", n, st.scalar, device, zero=True)
+    g_opacity = _array(pool, "grad_opacity", n, st.scalar, device, zero=True)
+    pose_partial = _array(pool, "pose_partial", int(POSE_GRAD_SLOTS) if want_pose else 1, types.mat44, device, zero=True)
     _launch_raster(
         st, bwd,
         inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
@@ -403,7 +442,7 @@ def raster_backward(
         outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
     )
     wp.launch(
-        project_gaussians_backward, dim=n,
+        kern.project_gaussians_backward, dim=n,
         inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,
                 st.settings.screen_dilation, g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
         outputs=[out["means"], out["log_radii"], out["opacity_logits"], pose_partial],
@@ -411,7 +450,7 @@ def raster_backward(
     )
     if want_pose:
         lanes = 32 if device.startswith("cuda") else 1
-        wp.launch(sum_pose_slots, dim=16 * lanes, inputs=[pose_partial, lanes], outputs=[out["w2c"]], device=device,
+        wp.launch(kern.sum_pose_slots, dim=16 * lanes, inputs=[pose_partial, lanes], outputs=[out["w2c"]], device=device,
                   record_tape=False)
     return out
 
@@ -434,7 +473,8 @@ def rasterize_warp(
 
     Args:
         means: [N] wp.vec3; log_radii, opacity_logits: [N] float; values: [N] vector of 3 + C
-        (colour then features); w2c: [1] wp.mat44. Inputs with ``requires_grad`` receive
+        (colour then features); w2c: [1] wp.mat44. Or all in float64 (wp.vec3d, wp.float64,
+        ``value_vector(3 + C, wp.float64)``, wp.mat44d). Inputs with ``requires_grad`` receive
         gradients in ``.grad`` when ``tape.backward()`` runs. budget: sizes the sort buffers
         without a host sync (``IntersectionBudget``).
     Returns:
@@ -444,8 +484,8 @@ def rasterize_warp(
     st = raster_forward(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
                         outputs_require_grad=tape is not None, budget=budget)
     p = intrinsics.width * intrinsics.height
-    alpha = wp.empty(p, dtype=float, device=st.device, requires_grad=tape is not None)
-    wp.launch(one_minus, dim=p, inputs=[st.out_transmittance], outputs=[alpha], device=st.device, record_tape=False)
+    alpha = wp.empty(p, dtype=st.scalar, device=st.device, requires_grad=tape is not None)
+    wp.launch(st.kernels.one_minus, dim=p, inputs=[st.out_transmittance], outputs=[alpha], device=st.device, record_tape=False)
     outputs = {"values": st.out_values, "depth": st.out_depth, "alpha": alpha, "depth_sq": st.out_depth_sq}
     if tape is None:
         return outputs
@@ -466,21 +506,65 @@ def rasterize_warp(
 # --------------------------------------------------------------------------------------------
 # the torch front
 # --------------------------------------------------------------------------------------------
+_DOUBLE_BACKWARD = (
+    "render() has no second derivative: its backward is explicit Warp kernels (kernels/rasterize.py) that "
+    "are not differentiable themselves, so double backward through a render (torch.autograd.gradgradcheck, "
+    "Hessian-vector products, a loss on gradients taken with create_graph=True) is not supported; first "
+    "derivatives, retain_graph=True and create_graph=True for other operations are")
+
+
+def _graph_kept() -> bool:
+    """Whether the backward running now keeps the graph (``retain_graph=True``, or
+    ``create_graph=True``, which implies it), so that a render's state must outlive it.
+
+    Torch tells a custom Function only through a private call (its own AOT autograd reads it the
+    same way); where that is missing the state is kept, which is right but frees it later."""
+    kept = getattr(torch._C._autograd, "_get_current_graph_task_keep_graph", None)
+    return True if kept is None else bool(kept())
+
+
+def _warp_view(t: torch.Tensor, dtype, device: str) -> wp.array:
+    """``t`` (detached) as a Warp array of ``dtype``, sharing its memory where it is contiguous."""
+    return wp.from_torch(t.detach().contiguous(), dtype=dtype)
+
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """The render's input gradients under ``create_graph=True``, unchanged, tied to the inputs by
+    a node whose backward raises: the gradients then say that they have no second derivative
+    when one is asked for, instead of looking constant (``requires_grad=False``) and letting a
+    loss on them miss the render's share silently."""
+
+    @staticmethod
+    def forward(ctx, num_grads: int, *tensors: torch.Tensor):
+        # tensors: the gradients, then the render's inputs (which only tie this node to the graph)
+        return tuple(t.clone() for t in tensors[:num_grads])
+
+    @staticmethod
+    def backward(ctx, *grads):
+        raise RuntimeError(_DOUBLE_BACKWARD)
+
+
 class RasterizeFunction(torch.autograd.Function):
-    """torch.autograd wrapper of ``raster_forward`` / ``raster_backward``."""
+    """torch.autograd wrapper of ``raster_forward`` / ``raster_backward``, in the inputs'
+    precision (float32 or float64, every input the same).
+
+    The state of the forward (Warp arrays) lives on ``ctx`` until a backward that does not keep
+    the graph has run; with ``retain_graph=True`` every backward reuses it and gives the same
+    gradients. The backward is not differentiable (``_FirstOrderOnly``)."""
 
     @staticmethod
     def forward(ctx, means, log_radii, opacity_logits, values, w2c, intrinsics, settings, budget):
         n, f = values.shape
         device = warp_device(means.device)
-        vecF = value_vector(f)
+        scalar = TORCH_TO_WARP_SCALAR[means.dtype]
+        types = precision_kernels(scalar).types
         with wp.ScopedDevice(device):
             st = raster_forward(
-                wp.from_torch(means.detach().contiguous(), dtype=wp.vec3),
-                wp.from_torch(log_radii.detach().contiguous()),
-                wp.from_torch(opacity_logits.detach().contiguous()),
-                wp.from_torch(values.detach().contiguous(), dtype=vecF),
-                wp.from_torch(w2c.detach().reshape(1, 4, 4).contiguous(), dtype=wp.mat44),
+                _warp_view(means, types.vec3, device),
+                _warp_view(log_radii, scalar, device),
+                _warp_view(opacity_logits, scalar, device),
+                _warp_view(values, value_vector(f, scalar), device),
+                _warp_view(w2c.reshape(1, 4, 4), types.mat44, device),
                 intrinsics, settings, budget=budget,
             )
         H, W = intrinsics.height, intrinsics.width
@@ -489,19 +573,28 @@ class RasterizeFunction(torch.autograd.Function):
         alpha = 1.0 - wp.to_torch(st.out_transmittance).reshape(H, W)
         depth_sq = wp.to_torch(st.out_depth_sq).reshape(H, W)
         ctx.state = st
+        ctx.inputs = (means, log_radii, opacity_logits, values, w2c)  # for _FirstOrderOnly only
         ctx.mark_non_differentiable(depth_sq)
         return img, depth, alpha, depth_sq
 
     @staticmethod
     def backward(ctx, g_img, g_depth, g_alpha, _g_depth_sq):
-        st: RasterState = ctx.state
+        st: RasterState | None = ctx.state
+        if st is None:
+            raise RuntimeError("Trying to backward through a render a second time, after the first backward freed its "
+                               "state: pass retain_graph=True to the first backward")
         f = st.num_channels
-        vecF = value_vector(f)
+        vecF = value_vector(f, st.scalar)
         p = st.intrinsics.width * st.intrinsics.height
         dev = g_img.device if g_img is not None else (g_depth.device if g_depth is not None else g_alpha.device)
+        dtype = ctx.inputs[0].dtype
 
         def flat(g, shape):
-            return torch.zeros(shape, device=dev) if g is None else g.reshape(shape).float().contiguous()
+            # autograd hands over expanded (stride 0) or otherwise strided gradients: contiguous copies
+            # (detached: under create_graph=True they may carry a graph, which Warp would look into)
+            if g is None:
+                return torch.zeros(shape, device=dev, dtype=dtype)
+            return g.detach().reshape(shape).to(dtype).contiguous()
 
         with wp.ScopedDevice(st.device):
             grads = raster_backward(
@@ -513,17 +606,37 @@ class RasterizeFunction(torch.autograd.Function):
                 want_appearance=ctx.needs_input_grad[2] or ctx.needs_input_grad[3],
             )
         n = st.means.shape[0]
-        ctx.state = None
-        return (
+        result = [
             wp.to_torch(grads["means"]).reshape(n, 3),
             wp.to_torch(grads["log_radii"]),
             wp.to_torch(grads["opacity_logits"]),
             wp.to_torch(grads["values"]).reshape(n, f),
             wp.to_torch(grads["w2c"]).reshape(4, 4) if ctx.needs_input_grad[4] else None,
-            None,
-            None,
-            None,
-        )
+        ]
+        inputs = ctx.inputs
+        if not _graph_kept():  # free the intermediates now, as autograd frees saved tensors
+            ctx.state = None
+            ctx.inputs = None
+        if torch.is_grad_enabled():  # create_graph=True: gradients that refuse a second derivative
+            slots = [i for i, g in enumerate(result) if g is not None and ctx.needs_input_grad[i]]
+            anchors = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]
+            tied = _FirstOrderOnly.apply(len(slots), *[result[i] for i in slots], *anchors)
+            for i, g in zip(slots, tied):
+                result[i] = g
+        return (*result, None, None, None)
+
+
+def check_precision(*tensors: torch.Tensor) -> None:
+    """Raise ValueError unless every tensor is float32, or every one float64 (``render``'s
+    inputs, ``means`` first)."""
+    names = ("means", "log_radii", "opacity_logits", "colors", "features", "w2c")
+    dtype = tensors[0].dtype
+    for name, t in zip(names, tensors):
+        if t.dtype not in TORCH_TO_WARP_SCALAR:
+            raise ValueError(f"{name} must be float32 (or float64, to check gradients), got {t.dtype}")
+        if t.dtype != dtype:
+            raise ValueError(f"{name} is {t.dtype} but means is {dtype}: pass every input in one precision "
+                             "(float32, or float64 to check gradients)")
 
 
 def check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c, intrinsics) -> None:
@@ -535,8 +648,8 @@ def check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c,
     for name, t in tensors.items():
         if not isinstance(t, torch.Tensor):
             raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-        if t.dtype != torch.float32:
-            raise ValueError(f"{name} must be float32, got {t.dtype}")
+    check_precision(*tensors.values())
+    for name, t in tensors.items():
         if t.device != means.device:
             raise ValueError(f"{name} is on {t.device} but means is on {means.device}; put all inputs on one device")
     n = means.shape[0] if means.ndim == 2 else -1
@@ -580,13 +693,21 @@ def render(
         settings: compositing constants.
         budget: sizes the sort buffers without a host sync (``IntersectionBudget``; the
             optimisation loops pass one), instead of reading the intersection count back.
+    Every tensor is float32, or every one float64 (the kernels' float64 build, for
+    ``torch.autograd.gradcheck``); any layout (non-contiguous ones are copied).
     Returns:
-        RenderOutput with [H, W, ...] tensors on the inputs' device.
+        RenderOutput with [H, W, ...] tensors on the inputs' device, in the inputs' precision.
+    Raises:
+        ValueError: a malformed input (shape, dtype, mixed precisions, device, non-finite values,
+            a non-rigid pose), checked before any work; with ``settings.check_inputs=False``
+            only the precision is checked.
     """
     if features is None:
-        features = torch.zeros(means.shape[0] if means.ndim == 2 else 0, 0, device=means.device)
+        features = torch.zeros(means.shape[0] if means.ndim == 2 else 0, 0, device=means.device, dtype=means.dtype)
     if settings.check_inputs:
         check_render_inputs(means, log_radii, opacity_logits, colors, features, w2c, intrinsics)
+    else:  # the precision is checked in any case: no host sync, and a mix would fail deep inside Warp
+        check_precision(means, log_radii, opacity_logits, colors, features, w2c)
     values = torch.cat([colors, features], dim=1) if features.shape[1] else colors
     img, depth, alpha, depth_sq = RasterizeFunction.apply(means, log_radii, opacity_logits, values, w2c, intrinsics, settings,
                                                          budget)

@@ -48,3 +48,17 @@ def test_rasterizer_compiles_for_cuda(num_channels, staged, nvrtc, tmp_path):
     _, forward, backward = rasterize.make_rasterize_kernels(num_channels, 16, staged)
     for kernel in (forward, backward):
         assert len(_compile_to_ptx(kernel.module, tmp_path / kernel.key)) == 1
+
+
+@pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
+def test_float64_kernels_compile_for_cuda(staged, nvrtc, tmp_path):
+    """The float64 build (kernels/precision.py) that gradcheck runs: double warp-lane sums,
+    double atomics and shared-memory batches. Its projection, binning and element-wise kernels
+    share one module; a rasterizer build's forward and backward share another."""
+    from stamics_warp.render import precision_kernels
+
+    shared = precision_kernels(wp.float64).project_gaussians.module
+    assert len(_compile_to_ptx(shared, tmp_path / "shared")) == 1
+    _, forward, backward = rasterize.make_rasterize_kernels(5, 16, staged, wp.float64)
+    assert forward.module is backward.module
+    assert len(_compile_to_ptx(forward.module, tmp_path / "rasterize")) == 1

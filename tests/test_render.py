@@ -315,7 +315,8 @@ def _good():
     [
         (lambda a: a.update(means=torch.zeros(5, 2)), "means must have shape"),
         (lambda a: a.update(log_radii=torch.zeros(4)), "log_radii must have shape"),
-        (lambda a: a.update(colors=torch.zeros(5, 3, dtype=torch.float64)), "colors must be float32"),
+        (lambda a: a.update(colors=torch.zeros(5, 3, dtype=torch.float64)), "colors is torch.float64 but means is torch.float32"),
+        (lambda a: a.update(features=torch.zeros(5, 2, dtype=torch.float16)), "features must be float32 .or float64"),
         (lambda a: a.update(features=torch.zeros(4, 2)), "features must have shape"),
         (lambda a: a["means"].__setitem__((0, 0), float("nan")), "non-finite values .* means"),
         (lambda a: a["opacity_logits"].__setitem__(0, float("inf")), "non-finite values .* opacity_logits"),

@@ -1,0 +1,209 @@
+"""The rasterizer under ``torch.autograd.gradcheck``, and the edges of its input.
+
+- the kernels' float64 build against the dense float64 reference and under gradcheck, for every
+  input render() differentiates: means, log radii, opacity logits, colours, feature channels and
+  the pose (quaternion + translation through ``pose_matrix``, and the 4x4 matrix itself);
+- ``retain_graph`` (backward twice gives the same gradients) and no double backward (a clear
+  error, also from ``gradgradcheck``);
+- mixed precisions are refused.
+
+The scenes are tiny (16x12 pixels, 4x3 tiles of 4 px, four Gaussians), and the tests share as
+few kernel builds as they can (float64: the 5-channel per-pixel kernels at the CPU's tile of 4,
+and the staged ones for their own check): Warp compiles each new build, seconds on a CPU.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+import warp as wp
+
+from stamics_warp.camera import Intrinsics, pose_matrix
+from stamics_warp.kernels.rasterize import value_vector
+from stamics_warp.render import RenderSettings, rasterize_warp, render
+from stamics_warp.render_reference import render_reference
+
+K = Intrinsics(fx=20.0, fy=21.0, cx=7.3, cy=5.6, width=16, height=12)  # 4x3 tiles of 4 px on the CPU
+F64 = torch.float64
+SCENE_INPUTS = ("means", "log_radii", "opacity_logits", "colors", "features")
+OUTPUTS = ("color", "depth", "silhouette", "features")  # depth_sq is forward only
+
+
+def gradcheck_scene(dtype=F64) -> dict[str, torch.Tensor]:
+    """Four Gaussians overlapping at distinct depths (occlusion: each one's gradient depends on
+    those in front and behind), one reaching past the image border, footprints over several tiles;
+    opacities 0.35-0.85 (no pixel saturates or terminates) and a pose near the identity. The
+    render is piecewise smooth (the min_alpha cut-off and the tile culling are steps); at these
+    values no pixel lies within a finite-difference step of a step."""
+    g = torch.Generator().manual_seed(3)
+    s = {
+        "means": torch.tensor([[0.00, 0.00, 2.0], [0.25, 0.10, 2.4], [-0.30, -0.15, 2.9], [0.80, 0.55, 2.2]]),
+        "log_radii": torch.log(torch.tensor([0.22, 0.30, 0.38, 0.25])),
+        "opacity_logits": torch.tensor([0.4, -0.6, 1.7, 0.0]),
+        "colors": torch.rand(4, 3, generator=g),
+        "features": torch.randn(4, 2, generator=g),
+        "quat": torch.tensor([0.995, 0.03, -0.05, 0.02]),
+        "trans": torch.tensor([0.03, -0.02, 0.05]),
+    }
+    return {k: v.to(dtype) for k, v in s.items()}
+
+
+def _render(p: dict, settings: RenderSettings = RenderSettings(), renderer=render):
+    w2c = p["w2c"] if "w2c" in p else pose_matrix(p["quat"], p["trans"])
+    return renderer(p["means"], p["log_radii"], p["opacity_logits"], p["colors"], p["features"], w2c, K, settings)
+
+
+def _outputs_of(names: tuple[str, ...], base: dict, settings: RenderSettings = RenderSettings()):
+    """The function gradcheck differentiates: ``names``' tensors in, every differentiable output out."""
+
+    def fn(*xs):
+        out = _render({**base, **dict(zip(names, xs))}, settings)
+        return tuple(getattr(out, name) for name in OUTPUTS)
+
+    return fn
+
+
+def _grads(out, p: dict, names: tuple[str, ...], seed: int = 0, **kw) -> tuple[torch.Tensor, ...]:
+    """Gradients of a random linear loss on every differentiable output."""
+    g = torch.Generator().manual_seed(seed)
+    loss = sum((torch.randn(getattr(out, n).shape, generator=g, dtype=F64) * getattr(out, n)).sum() for n in OUTPUTS)
+    return torch.autograd.grad(loss, [p[n] for n in names], **kw)
+
+
+# ------------------------------------------------------------------------------------ float64 build
+def test_float64_render_matches_the_float64_reference():
+    """float64 kernels: outputs and every input's gradient equal the dense float64 reference to
+    float64 rounding (a float32 step anywhere inside would show as ~1e-7)."""
+    names = (*SCENE_INPUTS, "quat", "trans")
+    p = {k: v.clone().requires_grad_(True) for k, v in gradcheck_scene().items()}
+    q = {k: v.clone().requires_grad_(True) for k, v in gradcheck_scene().items()}
+    out, ref = _render(p), _render(q, renderer=render_reference)
+    for name in (*OUTPUTS, "depth_sq"):
+        got, want = getattr(out, name), getattr(ref, name)
+        assert got.dtype == F64
+        assert (got - want).abs().max().item() < 1e-12, name
+    assert ref.silhouette.max() > 0.5 and (ref.silhouette > 1e-3).float().mean() > 0.5  # a scene, not a few specks
+    for name, got, want in zip(names, _grads(out, p, names), _grads(ref, q, names)):
+        assert got.dtype == F64
+        scale = want.abs().max().item()
+        assert scale > 0 and (got - want).abs().max().item() <= 1e-10 * scale, name
+
+
+def test_tape_front_runs_float64_too():
+    """rasterize_warp (the wp.Tape front) takes float64 Warp arrays and runs the same float64
+    kernels: outputs and the means' gradient equal the torch front's bit for bit."""
+    s = gradcheck_scene()
+    w2c = pose_matrix(s["quat"], s["trans"])
+    values = torch.cat([s["colors"], s["features"]], 1)
+    means = wp.array(s["means"].numpy(), dtype=wp.vec3d, requires_grad=True)
+    arrays = [wp.array(s["log_radii"].numpy(), dtype=wp.float64), wp.array(s["opacity_logits"].numpy(), dtype=wp.float64),
+              wp.array(values.numpy(), dtype=value_vector(5, wp.float64)),
+              wp.array(w2c.numpy().reshape(1, 4, 4), dtype=wp.mat44d)]
+    tape = wp.Tape()
+    with tape:
+        out = rasterize_warp(means, *arrays, intrinsics=K, tape=tape)
+    weights = torch.randn(K.height * K.width, generator=torch.Generator().manual_seed(2), dtype=F64)
+    tape.backward(grads={out["depth"]: wp.array(weights.numpy(), dtype=wp.float64)})
+
+    p = {k: v.clone().requires_grad_(k == "means") for k, v in s.items()}
+    ref = _render(p)
+    (weights.reshape(K.height, K.width) * ref.depth).sum().backward()
+    assert torch.equal(torch.from_numpy(out["depth"].numpy()).reshape(K.height, K.width), ref.depth.detach())
+    assert torch.equal(torch.from_numpy(out["values"].numpy())[:, 3:].reshape(K.height, K.width, 2), ref.features.detach())
+    assert torch.equal(torch.from_numpy(means.grad.numpy()), p["means"].grad) and p["means"].grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("dilation", [0.0, 0.3])
+def test_gradcheck_every_input(dilation):
+    """torch.autograd.gradcheck (float64 central differences against the backward kernels) for
+    every differentiable input at once: means, log radii, opacity logits, colours, features,
+    and the pose as a quaternion (normalised in pose_matrix) and a translation; with and without
+    the screen-space dilation."""
+    names = (*SCENE_INPUTS, "quat", "trans")
+    base = gradcheck_scene()
+    inputs = tuple(base[n].clone().requires_grad_(True) for n in names)
+    assert torch.autograd.gradcheck(_outputs_of(names, base, RenderSettings(screen_dilation=dilation)), inputs)
+
+
+@pytest.fixture
+def cpu_blocks():
+    """Warp's CPU thread blocks, under which the staged (shared-memory) kernels, CUDA's default,
+    run on the CPU too (as in test_render.py)."""
+    if not hasattr(wp.config, "enable_cpu_blocks"):
+        pytest.skip("this Warp has no CPU thread blocks")
+    before = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = before
+
+
+def test_gradcheck_staged_kernels(cpu_blocks):
+    """The same check for the staged kernels (CUDA's form: batches of a tile's Gaussians through
+    shared memory, the backward walking them back to front batch by batch), run on the CPU."""
+    names = (*SCENE_INPUTS, "quat", "trans")
+    base = gradcheck_scene()
+    inputs = tuple(base[n].clone().requires_grad_(True) for n in names)
+    assert torch.autograd.gradcheck(_outputs_of(names, base, RenderSettings(staged=True, tile_size=1)), inputs)
+
+
+def test_gradcheck_pose_matrix():
+    """The world-to-camera matrix itself, in every one of its 16 entries (check_inputs off: a
+    finite-difference step leaves the rigid transforms, which the input check would refuse)."""
+    base = gradcheck_scene()
+    w2c = pose_matrix(base.pop("quat"), base.pop("trans")).detach().requires_grad_(True)
+    assert torch.autograd.gradcheck(_outputs_of(("w2c",), base, RenderSettings(check_inputs=False)), (w2c,))
+
+
+# ------------------------------------------------------------------------------------ retain_graph
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_backward_twice_with_retain_graph(dtype):
+    """Two backwards through one graph give the same gradients (bit for bit on the CPU), and
+    .backward twice accumulates twice; a second backward without retain_graph says so."""
+    names = (*SCENE_INPUTS, "quat", "trans")
+    p = {k: v.clone().requires_grad_(True) for k, v in gradcheck_scene(dtype).items()}
+    out = _render(p)
+    first = _grads(out, p, names, retain_graph=True)
+    second = _grads(out, p, names, retain_graph=True)
+    for name, a, b in zip(names, first, second):
+        assert torch.equal(a, b), name
+    out.depth.sum().backward(retain_graph=True)
+    once = p["means"].grad.clone()
+    out.depth.sum().backward()  # the last one may free the graph
+    torch.testing.assert_close(p["means"].grad, 2 * once, rtol=0, atol=0)
+    with pytest.raises(RuntimeError, match="render a second time.*retain_graph=True"):
+        out.depth.sum().backward()
+
+
+# ------------------------------------------------------------------------------------ double backward
+def test_double_backward_raises_a_clear_error():
+    """The backward kernels are not differentiable: gradients taken with create_graph=True equal
+    the plain ones and carry a graph, and differentiating them again (a gradient penalty,
+    gradgradcheck) raises instead of silently leaving the render's share out."""
+    names = ("means", "colors", "quat")
+    p = {k: v.clone().requires_grad_(True) for k, v in gradcheck_scene().items()}
+    plain = _grads(_render(p), p, names)
+    tied = _grads(_render(p), p, names, create_graph=True)
+    for a, b in zip(plain, tied):
+        assert torch.equal(a, b) and b.requires_grad
+    with pytest.raises(RuntimeError, match="no second derivative"):
+        sum((g * g).sum() for g in tied).backward()
+    base = gradcheck_scene()
+    weights = torch.randn(K.height, K.width, generator=torch.Generator().manual_seed(1), dtype=F64)
+
+    def weighted_depth(means):  # one output: gradgradcheck then perturbs one grad_output, not 16 x 12 x 7
+        return (weights * _render({**base, "means": means}).depth).sum()
+
+    with pytest.raises(RuntimeError, match="no second derivative"):
+        torch.autograd.gradgradcheck(weighted_depth, (base["means"].clone().requires_grad_(True),))
+
+
+# ------------------------------------------------------------------------------------ precisions
+@pytest.mark.parametrize("check_inputs", [True, False])
+def test_mixed_precisions_are_refused(check_inputs):
+    p = gradcheck_scene(torch.float32)
+    settings = RenderSettings(check_inputs=check_inputs)
+    with pytest.raises(ValueError, match="colors is torch.float64 but means is torch.float32: pass every input in one"):
+        _render({**p, "colors": p["colors"].double()}, settings)
+    with pytest.raises(ValueError, match="w2c is torch.float32 but means is torch.float64"):
+        _render({**gradcheck_scene(F64), "w2c": torch.eye(4)}, settings)
+    with pytest.raises(ValueError, match="means must be float32 .or float64.*float16"):
+        _render({k: v.half() for k, v in p.items()}, settings)
