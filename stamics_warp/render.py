@@ -524,7 +524,13 @@ def _graph_kept() -> bool:
 
 
 def _warp_view(t: torch.Tensor, dtype, device: str) -> wp.array:
-    """``t`` (detached) as a Warp array of ``dtype``, sharing its memory where it is contiguous."""
+    """``t`` (detached) as a Warp array of ``dtype``, sharing its memory where it is contiguous.
+
+    An empty tensor becomes a new empty array: ``wp.from_torch`` rejects the layouts some empty
+    tensors have, e.g. ``torch.from_numpy(np.zeros((0, 3)))`` with strides (0, 0), which
+    ``contiguous()`` leaves as they are (an empty tensor counts as contiguous)."""
+    if t.numel() == 0:
+        return wp.empty(0, dtype=dtype, device=device)
     return wp.from_torch(t.detach().contiguous(), dtype=dtype)
 
 
@@ -683,7 +689,8 @@ def render(
     """Render N isotropic Gaussians into a pinhole camera.
 
     Args:
-        means: [N, 3] world positions.
+        means: [N, 3] world positions. N = 0 renders the background (zero colour, depth and
+            silhouette), with zero gradients.
         log_radii: [N] log standard deviations (metres).
         opacity_logits: [N] opacity logits.
         colors: [N, 3] colours.

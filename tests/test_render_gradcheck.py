@@ -5,7 +5,8 @@
   the pose (quaternion + translation through ``pose_matrix``, and the 4x4 matrix itself);
 - ``retain_graph`` (backward twice gives the same gradients) and no double backward (a clear
   error, also from ``gradgradcheck``);
-- mixed precisions are refused.
+- mixed precisions are refused;
+- empty scenes of any tensor layout render the background with zero gradients.
 
 The scenes are tiny (16x12 pixels, 4x3 tiles of 4 px, four Gaussians), and the tests share as
 few kernel builds as they can (float64: the 5-channel per-pixel kernels at the CPU's tile of 4,
@@ -13,6 +14,7 @@ and the staged ones for their own check): Warp compiles each new build, seconds 
 """
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import warp as wp
@@ -207,3 +209,42 @@ def test_mixed_precisions_are_refused(check_inputs):
         _render({**gradcheck_scene(F64), "w2c": torch.eye(4)}, settings)
     with pytest.raises(ValueError, match="means must be float32 .or float64.*float16"):
         _render({k: v.half() for k, v in p.items()}, settings)
+
+
+# ------------------------------------------------------------------------------------ empty scenes
+def _empty(layout: str, dtype, c: int = 2) -> dict[str, torch.Tensor]:
+    """An empty scene as a user might build it."""
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    if layout == "numpy":  # torch.from_numpy of an empty (0, k) array: strides (0, 0)
+        make = lambda *shape: torch.from_numpy(np.zeros(shape, np_dtype))  # noqa: E731
+    elif layout == "sliced":  # the first 0 rows of a scene
+        make = lambda *shape: torch.zeros((5,) + shape[1:], dtype=dtype)[:0]  # noqa: E731
+    elif layout == "transposed":
+        make = lambda *shape: torch.zeros(shape[::-1], dtype=dtype).permute(*range(len(shape) - 1, -1, -1))  # noqa: E731
+    else:
+        make = lambda *shape: torch.zeros(shape, dtype=dtype)  # noqa: E731
+    return {"means": make(0, 3), "log_radii": make(0), "opacity_logits": make(0), "colors": make(0, 3),
+            "features": make(0, c)}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("layout", ["numpy", "sliced", "transposed", "plain"])
+def test_empty_scene_renders_the_background_with_zero_gradients(layout, dtype):
+    scene = {k: v.requires_grad_(True) for k, v in _empty(layout, dtype).items()}
+    if layout == "numpy":
+        assert scene["means"].stride() == (0, 0)  # the layout wp.from_torch refused
+    quat = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype, requires_grad=True)
+    trans = torch.zeros(3, dtype=dtype, requires_grad=True)
+    out = _render({**scene, "quat": quat, "trans": trans})
+    for name in (*OUTPUTS, "depth_sq"):
+        t = getattr(out, name)
+        assert t.dtype == dtype and t.shape[:2] == (K.height, K.width) and not t.any(), name
+    assert out.features.shape == (K.height, K.width, 2)
+    loss = sum(getattr(out, n).sum() for n in OUTPUTS)
+    grads = torch.autograd.grad(loss, [*scene.values(), quat, trans], allow_unused=True)
+    for (name, t), g in zip([*scene.items(), ("quat", quat), ("trans", trans)], grads):
+        assert g is None or (g.shape == t.shape and not g.any()), name
+    if dtype == torch.float32:  # (in float64 this would build 3-channel kernels for this one check)
+        no_features = render(scene["means"], scene["log_radii"], scene["opacity_logits"], scene["colors"], None,
+                             torch.eye(4, dtype=dtype), K)
+        assert no_features.features.shape == (K.height, K.width, 0) and not no_features.silhouette.any()
