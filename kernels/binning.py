@@ -19,9 +19,14 @@ import warp as wp
 from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import make_footprint_funcs
 
-# Depth enters the sort key quantised to 2^-20 m (about 1 micrometre) over [0, 4096) m.
+# Depth enters the low 32 bits of the sort key quantised to 2^-20 m (about 1 micrometre) over
+# [0, 4096) m; the tile id takes the bits above. Depths from 4096 m on all get the largest code,
+# 2^32 - 1, and keep the order of their Gaussians' indices among themselves. The clamp is on the
+# integer: the float nearest 2^32 - 1 is 2^32 in float32, a code that would carry into the tile
+# bits and bin the Gaussian into another tile (drawn twice there, missing from its own).
 DEPTH_KEY_SCALE = wp.constant(1048576.0)
-DEPTH_KEY_MAX = wp.constant(4294967295.0)
+DEPTH_CODE_LIMIT = wp.constant(4294967296.0)  # 2^32, exact in float32: the float clamp before the int conversion
+DEPTH_CODE_MAX = wp.constant(wp.int64(4294967295))  # 2^32 - 1, the largest code that stays out of the tile bits
 
 
 @wp.func
@@ -73,8 +78,8 @@ def tile_ranges_from_keys(
 
 @wp.func
 def depth_code(depth: float):
-    """The sort key's depth bits: depth quantised to 2^-20 m."""
-    return wp.int64(wp.clamp(depth * DEPTH_KEY_SCALE, 0.0, DEPTH_KEY_MAX))
+    """The sort key's depth bits: depth quantised to 2^-20 m, clamped to [0, 2^32 - 1]."""
+    return wp.min(wp.int64(wp.clamp(depth * DEPTH_KEY_SCALE, 0.0, DEPTH_CODE_LIMIT)), DEPTH_CODE_MAX)
 
 
 @functools.lru_cache(maxsize=None)

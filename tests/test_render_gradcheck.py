@@ -6,7 +6,8 @@
 - ``retain_graph`` (backward twice gives the same gradients) and no double backward (a clear
   error, also from ``gradgradcheck``);
 - mixed precisions are refused;
-- empty scenes of any tensor layout render the background with zero gradients.
+- empty scenes of any tensor layout render the background with zero gradients;
+- depths from 4096 m on saturate the sort key instead of carrying into its tile bits.
 
 The scenes are tiny (16x12 pixels, 4x3 tiles of 4 px, four Gaussians), and the tests share as
 few kernel builds as they can (float64: the 5-channel per-pixel kernels at the CPU's tile of 4,
@@ -21,7 +22,7 @@ import warp as wp
 
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.kernels.rasterize import value_vector
-from stamics_warp.render import RenderSettings, rasterize_warp, render
+from stamics_warp.render import IntersectionBudget, RenderSettings, raster_forward, rasterize_warp, render
 from stamics_warp.render_reference import render_reference
 
 K = Intrinsics(fx=20.0, fy=21.0, cx=7.3, cy=5.6, width=16, height=12)  # 4x3 tiles of 4 px on the CPU
@@ -248,3 +249,85 @@ def test_empty_scene_renders_the_background_with_zero_gradients(layout, dtype):
         no_features = render(scene["means"], scene["log_radii"], scene["opacity_logits"], scene["colors"], None,
                              torch.eye(4, dtype=dtype), K)
         assert no_features.features.shape == (K.height, K.width, 0) and not no_features.silhouette.any()
+
+
+# ------------------------------------------------------------------------------------ far depths
+def _with_far(depths: list[float], c: int = 2) -> dict[str, torch.Tensor]:
+    """Near Gaussians at 1.5-3 m, then one Gaussian at each of ``depths``, centred in the image
+    and wide enough (r = 0.25 z) to cover every tile: it sits behind all the near ones."""
+    g = torch.Generator().manual_seed(7)
+    n = 12
+    near = {
+        "means": torch.cat([torch.rand(n, 2, generator=g) - 0.5, 1.5 + 1.5 * torch.rand(n, 1, generator=g)], 1),
+        "log_radii": torch.log(0.04 + 0.06 * torch.rand(n, generator=g)),
+        "opacity_logits": torch.randn(n, generator=g),
+        "colors": torch.rand(n, 3, generator=g),
+        "features": torch.randn(n, c, generator=g),
+    }
+    z = torch.tensor(depths, dtype=torch.float64)
+    far = {
+        "means": torch.stack([0.02 * z, -0.01 * z, z], 1).float(),
+        "log_radii": torch.log(0.25 * z).float(),
+        "opacity_logits": torch.full((len(depths),), 0.5),
+        "colors": torch.rand(len(depths), 3, generator=g),
+        "features": torch.randn(len(depths), c, generator=g),
+    }
+    return {k: torch.cat([near[k], far[k]]) for k in near}
+
+
+def _tile_lists(scene: dict) -> list[list[int]]:
+    """Each tile's Gaussians in their sorted (compositing) order, from the render's binning."""
+    values = torch.cat([scene["colors"], scene["features"]], 1)
+    with wp.ScopedDevice("cpu"):
+        st = raster_forward(wp.from_torch(scene["means"], dtype=wp.vec3), wp.from_torch(scene["log_radii"]),
+                            wp.from_torch(scene["opacity_logits"]), wp.from_torch(values, dtype=value_vector(values.shape[1])),
+                            wp.from_torch(torch.eye(4).reshape(1, 4, 4), dtype=wp.mat44), K, RenderSettings())
+    starts, ends, ids = st.tile_start.numpy(), st.tile_end.numpy(), st.sorted_ids.numpy()
+    assert int((ends - starts).sum()) == int(st.tile_count.numpy().sum())  # every emitted pair is in a tile's range
+    return [ids[a:b].tolist() for a, b in zip(starts, ends)]
+
+
+def _assert_matches_reference(scene: dict, budget=None):
+    out = render(**scene, w2c=torch.eye(4), intrinsics=K, budget=budget)
+    ref = render_reference(**{k: v.double() for k, v in scene.items()}, w2c=torch.eye(4, dtype=F64), intrinsics=K)
+    for name in ("color", "silhouette", "features"):
+        err = (getattr(out, name).double() - getattr(ref, name)).abs().max().item()
+        assert err < 2e-5, f"{name}: max |warp - reference| = {err:.3g}"
+    # depth scales with the far Gaussians' depths: relative to it
+    scale = max(1.0, ref.depth.abs().max().item())
+    assert (out.depth.double() - ref.depth).abs().max().item() < 2e-6 * scale
+
+
+@pytest.mark.parametrize("depth", [4096.0, 5000.0, 1e5, 1e9])
+def test_a_gaussian_beyond_4096_m_is_drawn_once_in_each_of_its_tiles(depth):
+    """Past 2^32 quantisation steps (4096 m) the depth code used to carry into the tile id: the
+    far Gaussian went to the wrong tiles (drawn twice in one, missing from another). Now every
+    tile holds it once and last, and the render is the reference's, also through a budget's
+    padded sort (whose padding key must still sort after it)."""
+    scene = _with_far([depth])
+    far = scene["means"].shape[0] - 1
+    lists = _tile_lists(scene)
+    assert len(lists) == 12
+    for t, held in enumerate(lists):
+        assert held.count(far) == 1 and held[-1] == far, f"tile {t}: {held}"
+        assert len(held) == len(set(held)), f"tile {t} holds a Gaussian twice: {held}"
+    _assert_matches_reference(scene)
+    budget = IntersectionBudget(headroom=2.0)
+    budget.begin()
+    for _ in range(2):  # calibrating, then padded to the capacity
+        _assert_matches_reference(scene, budget=budget)
+    assert budget.end()
+
+
+def test_far_gaussians_leave_the_near_ones_order_unchanged():
+    """With far Gaussians (5 km and 100 km, whose codes both saturate: among themselves they keep
+    their index order, here their depth order) every tile lists the near Gaussians in the
+    order it lists them without the far ones, and the far ones after them."""
+    scene = _with_far([5000.0, 1e5])
+    n_near = scene["means"].shape[0] - 2
+    with_far = _tile_lists(scene)
+    near_only = _tile_lists({k: v[:n_near] for k, v in scene.items()})
+    assert sum(map(len, near_only)) > 12  # near Gaussians share tiles: there is an order to keep
+    for t, (a, b) in enumerate(zip(with_far, near_only)):
+        assert a == b + [n_near, n_near + 1], f"tile {t}: {a} vs {b}"
+    _assert_matches_reference(scene)
