@@ -623,6 +623,11 @@ class RasterizeFunction(torch.autograd.Function):
         if not _graph_kept():  # free the intermediates now, as autograd frees saved tensors
             ctx.state = None
             ctx.inputs = None
+        elif st.pool is not None:
+            # A pooled render (IntersectionBudget(reuse_buffers=True)) writes its gradients into the
+            # series' shared arrays, and autograd may keep them as .grad: the next backward of this
+            # kept graph would overwrite them there. Copies, in this case only (the loops never keep it).
+            result = [None if g is None else g.clone() for g in result]
         if torch.is_grad_enabled():  # create_graph=True: gradients that refuse a second derivative
             slots = [i for i, g in enumerate(result) if g is not None and ctx.needs_input_grad[i]]
             anchors = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]

@@ -50,9 +50,9 @@ def gradcheck_scene(dtype=F64) -> dict[str, torch.Tensor]:
     return {k: v.to(dtype) for k, v in s.items()}
 
 
-def _render(p: dict, settings: RenderSettings = RenderSettings(), renderer=render):
+def _render(p: dict, settings: RenderSettings = RenderSettings(), renderer=render, **kw):
     w2c = p["w2c"] if "w2c" in p else pose_matrix(p["quat"], p["trans"])
-    return renderer(p["means"], p["log_radii"], p["opacity_logits"], p["colors"], p["features"], w2c, K, settings)
+    return renderer(p["means"], p["log_radii"], p["opacity_logits"], p["colors"], p["features"], w2c, K, settings, **kw)
 
 
 def _outputs_of(names: tuple[str, ...], base: dict, settings: RenderSettings = RenderSettings()):
@@ -174,6 +174,28 @@ def test_backward_twice_with_retain_graph(dtype):
     torch.testing.assert_close(p["means"].grad, 2 * once, rtol=0, atol=0)
     with pytest.raises(RuntimeError, match="render a second time.*retain_graph=True"):
         out.depth.sum().backward()
+
+
+def test_retain_graph_through_a_budget_with_shared_buffers():
+    """A render of a budget's series with shared buffers writes its gradients into the series'
+    arrays: a second backward through its kept graph must not overwrite what the first gave."""
+    scene = gradcheck_scene(torch.float32)
+
+    def two_backwards(budget):
+        p = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
+        out = _render(p, budget=budget)
+        out.depth.sum().backward(retain_graph=True)
+        first = p["means"].grad.clone()
+        out.color.sum().backward()
+        return first, p["means"].grad
+
+    exact_first, exact_total = two_backwards(None)
+    budget = IntersectionBudget(reuse_buffers=True)
+    budget.begin()
+    first, total = two_backwards(budget)
+    assert budget.end() and budget.buffers
+    assert torch.equal(first, exact_first) and torch.equal(total, exact_total)
+    assert not torch.equal(total, 2 * first)  # the two losses differ
 
 
 # ------------------------------------------------------------------------------------ double backward
