@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                                         "whole command, fresh process, --no-render --no-export": [],
                                         "whole command, fresh process": []}
         from stamics_warp.export import ExportFormat, export_scene
+        from stamics_warp.gravity import export_up
 
         render_instances(run, 0)  # kernel compilation / loading is not query time
         for _ in range(args.repeats):
@@ -87,8 +88,9 @@ def main(argv: list[str] | None = None) -> int:
             render_instances(run, best_view(run, ids[:1]))
             t3 = time.perf_counter()
             sub = run.gmap.select(run.gaussians_of(ids))
-            export_scene(sub, Path(tmp) / "m.usdc", ExportFormat.USD)
-            export_scene(sub, Path(tmp) / "m.ply", ExportFormat.PLY)
+            up = export_up(run.known_up, run.gmap.means.numpy(), run.poses_c2w)
+            export_scene(sub, Path(tmp) / "m.usdc", ExportFormat.USD, up=up)
+            export_scene(sub, Path(tmp) / "m.ply", ExportFormat.PLY, up=up)
             t4 = time.perf_counter()
             rows["load (checkpoint + table)"].append(t1 - t0)
             rows["answer (ranked matches)"].append(t2 - t1)

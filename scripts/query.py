@@ -124,17 +124,22 @@ def main(argv: list[str] | None = None) -> int:
             from stamics_warp.semantics.query import best_view, highlight, render_instances
 
             frame = frame if frame is not None else best_view(run, ids[:1])
+            import numpy as np
+
             # at least 640 px across, so the names stay readable on small runs
             rendered, colour = render_instances(run, frame, args.device, width=max(640, run.intrinsics.width))
-            write_image(out / "render.png", highlight(colour, rendered, matches)[..., ::-1])  # RGB -> BGR
+            write_image(out / "render.png", np.ascontiguousarray(highlight(colour, rendered, matches)[..., ::-1]))  # RGB -> BGR
             written.append("render.png")
         if not args.no_export:
             from stamics_warp.export import ExportFormat, export_scene
+            from stamics_warp.gravity import export_up
 
             sub = run.gmap.select(run.gaussians_of(ids))
             if len(sub):
-                export_scene(sub, out / "matches.usdc", ExportFormat.USD)
-                export_scene(sub, out / "matches.ply", ExportFormat.PLY)
+                # levelled like the run's own map.usdc (the whole map's floor, not the matches')
+                up = export_up(run.known_up, run.gmap.means.detach().cpu().numpy(), run.poses_c2w)
+                export_scene(sub, out / "matches.usdc", ExportFormat.USD, up=up)
+                export_scene(sub, out / "matches.ply", ExportFormat.PLY, up=up)
                 written += ["matches.usdc", "matches.ply"]
         table = {"query": label, "view_frame": frame,
                  "matches": [{"id": m.instance.id, "name": m.instance.name, "score": m.score, "reason": m.reason,

@@ -278,7 +278,8 @@ def test_overwrite_clears_the_previous_run_and_nothing_else(small_scene, full_ru
     assert partial.est_c2w.shape[0] == 1
     # no stale metrics, maps, renders or later frames' targets: only what one frame of the new run wrote
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "config.yaml", "semantics"]
-    assert all(p.name == "instance000000.png" for p in (out / "semantics").iterdir())
+    # the instance table of this run's checkpoint (and frame 0's target once its window has closed)
+    assert {p.name for p in (out / "semantics").iterdir()} <= {"instance000000.png", "instances.json"}
     assert "iters: 2" in (out / "config.yaml").read_text()
 
 

@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # torch and the map load only where a query needs them: a tex
 
     from stamics_warp.camera import Intrinsics
     from stamics_warp.gaussians import GaussianMap
+    from stamics_warp.gravity import UpDirection
     from stamics_warp.semantics.codes import InstanceCodes
 
 #: Where a run keeps its instance table.
@@ -83,6 +84,7 @@ class RunMap:
         codes: the run's instance codes (decode the map's rendered channels).
         clip_features: id -> [D] unit mean CLIP feature (runs with a CLIP encoder), else empty.
         encoder: the run's semantics.encoder.
+        known_up: the up direction the run's dataset knew (exports are levelled with it), or None.
     """
 
     folder: Path
@@ -93,6 +95,7 @@ class RunMap:
     codes: InstanceCodes
     clip_features: dict[int, torch.Tensor] = field(default_factory=dict)
     encoder: str = "handcrafted"
+    known_up: UpDirection | None = None
 
     def gaussians_of(self, ids: list[int]) -> torch.Tensor:
         """[N] bool: the Gaussians decoded as any of ``ids``."""
@@ -142,7 +145,7 @@ def load_run(folder: str | Path, instances: dict[int, InstanceRow] | None = None
 
     folder = Path(folder).expanduser()
     instances = load_instance_table(folder) if instances is None else instances
-    gmap, poses, intrinsics = load_checkpoint_for_export(folder)
+    gmap, poses, intrinsics, known_up = load_checkpoint_for_export(folder)
     if poses is None or intrinsics is None:
         raise ValueError(f"{folder / CHECKPOINT_NAME}: no trajectory or camera; queries need a SLAM run's checkpoint")
     payload = torch.load(str(folder / CHECKPOINT_NAME), map_location="cpu", weights_only=True)
@@ -151,7 +154,7 @@ def load_run(folder: str | Path, instances: dict[int, InstanceRow] | None = None
     codes = InstanceCodes.from_state_dict(payload["semantics"]["codes"])
     encoder = str(payload.get("config", {}).get("semantics", {}).get("encoder", "handcrafted"))
     clip = instance_mean_features(payload["semantics"]) if encoder in ("clip", "openclip") else {}
-    return RunMap(folder, gmap, poses, intrinsics, instances, codes, clip, encoder)
+    return RunMap(folder, gmap, poses, intrinsics, instances, codes, clip, encoder, known_up)
 
 
 def instance_mean_features(semantics_state: dict | None) -> dict[int, torch.Tensor]:
