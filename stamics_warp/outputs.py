@@ -76,7 +76,14 @@ def evaluate_rendering(
     indices = list(range(0, len(w2c), max(1, every)))
     ref_indices = list(range(0, len(w2c), splatam_every)) if splatam_every > 0 else []
     picture_at = set(indices[:: max(1, len(indices) // 3)][:3]) if indices else set()
-    semantic = SemanticAccumulator(codes, targets or {}) if codes is not None else None
+    semantic = None
+    if codes is not None:
+        labels = getattr(ds, "labels", None)
+        gt_class = dict(labels.instance_class_ids) if labels is not None and labels.instance_class_ids else None
+        inst, cls = gmap.instance_ids.detach().cpu(), gmap.class_ids.detach().cpu()
+        keep = (inst > 0) & (cls >= 0)
+        instance_class = dict(zip(inst[keep].tolist(), cls[keep].tolist()))
+        semantic = SemanticAccumulator(codes, targets or {}, instance_class, gt_class)
     for i in tqdm(sorted(set(indices) | set(ref_indices)), desc="evaluate", unit="frame", disable=not progress,
                   leave=False):
         frame = ds[i]
@@ -165,11 +172,19 @@ class SemanticAccumulator:
     Args:
         codes: the run's instance codes.
         targets: frame -> [H, W] final target ids (S_updated), as the run wrote them.
+        instance_class: the run's instance -> class id (its Gaussians' decoded classes), and
+        gt_class: the data's instance -> class id (labels.json); with both, the class-level mIoU
+            that semantic SLAM papers report (``semantic_class_miou``) is computed too.
     """
 
-    def __init__(self, codes: InstanceCodes, targets: dict[int, np.ndarray]) -> None:
+    def __init__(self, codes: InstanceCodes, targets: dict[int, np.ndarray], instance_class: dict[int, int] | None = None,
+                 gt_class: dict[int, int] | None = None) -> None:
         self.codes = codes
         self.targets = targets
+        self.instance_class = instance_class
+        self.gt_class = gt_class
+        self.class_inter: dict[int, int] = {}
+        self.class_union: dict[int, int] = {}
         self.rendered: dict[int, np.ndarray] = {}
         self.gt: dict[int, np.ndarray] = {}
         self.images: dict[int, np.ndarray] = {}
@@ -183,6 +198,8 @@ class SemanticAccumulator:
         self.rendered[i] = ids
         if gt is not None:
             self.gt[i] = gt
+            if self.instance_class is not None and self.gt_class is not None and gt.shape == ids.shape:
+                self._add_classes(ids, gt)
         self.images[i] = rgb
         target = self.targets.get(i)
         if target is not None and target.shape == ids.shape:
@@ -196,6 +213,24 @@ class SemanticAccumulator:
                 self.seg_l1.append(float(err[t > 0].mean()))
         return ids
 
+    def _add_classes(self, ids: np.ndarray, gt: np.ndarray) -> None:
+        """Accumulate per-class intersections and unions over the pixels the data labels."""
+        def lut(table: dict[int, int], values: np.ndarray) -> np.ndarray:
+            size = int(max(max(table, default=0), int(values.max(initial=0)))) + 1
+            dense = np.zeros(size, np.int64)  # 0: no class
+            for k, c in table.items():
+                if k >= 0:
+                    dense[k] = c
+            return dense[np.clip(values, 0, None)]
+
+        valid = gt > 0
+        pred = np.where(ids > 0, lut(self.instance_class, ids), 0)[valid]
+        true = lut(self.gt_class, gt)[valid]
+        for c in np.unique(true[true > 0]).tolist():
+            p, t = pred == c, true == c
+            self.class_inter[c] = self.class_inter.get(c, 0) + int((p & t).sum())
+            self.class_union[c] = self.class_union.get(c, 0) + int((p | t).sum())
+
     def metrics(self, min_pixels: int) -> dict:
         order = sorted(self.rendered)
         m: dict = {"semantic_instances_rendered": len({int(v) for i in order for v in np.unique(self.rendered[i]) if v})}
@@ -206,6 +241,9 @@ class SemanticAccumulator:
             m.update(semantic_miou=seq.miou, semantic_frame_miou=seq.frame_miou, semantic_consistency=seq.consistency,
                      semantic_miou_all_pixels=every.miou, semantic_consistency_all_pixels=every.consistency,
                      semantic_gt_instances=seq.num_gt_instances, semantic_min_pixels=min_pixels)
+            if self.class_union:
+                ious = [self.class_inter[c] / self.class_union[c] for c in sorted(self.class_union)]
+                m.update(semantic_class_miou=float(np.mean(ious)), semantic_gt_classes=len(ious))
         with_targets = [i for i in order if i in self.targets]
         if with_targets:
             seq = evaluate_sequence([self.rendered[i] for i in with_targets], [self.targets[i] for i in with_targets],

@@ -93,6 +93,8 @@ def test_semantic_metrics_of_a_run(sequence: Path, scene, tmp_path: Path) -> Non
     # the same run on the scene's own Replica layout: mIoU 0.94 (2-core CPU); here 0.92, depth in mm
     assert 0.8 < metrics["semantic_miou"] <= 1.0 and 0.9 < metrics["semantic_consistency"] <= 1.0
     assert metrics["frontend_miou"] > 0.95  # the gt segmenter's masks are the labels themselves
+    # the class-level mIoU the anchors report (SGS-SLAM 92.7, GS3LAM 96.6 on Replica)
+    assert metrics["semantic_gt_classes"] >= 2 and 0.7 < metrics["semantic_class_miou"] <= 1.0, metrics
 
 
 # ----------------------------------------------------------------------------- bad input

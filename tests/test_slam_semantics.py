@@ -33,6 +33,8 @@ def test_decoded_instances_match_ground_truth(semantic_run, small_scene):  # noq
     assert m["semantic_consistency"] >= 0.9, m
     assert m["semantic_agreement"] > 0.95, m
     assert m["semantic_gt_instances"] >= 2
+    # the class-level mIoU semantic SLAM papers report: classes through the labels each instance covers
+    assert m["semantic_gt_classes"] >= 2 and m["semantic_class_miou"] > 0.75, m
     # every Gaussian decoded from its own channels: most carry an instance, and the ids are the run's
     gmap = semantic_run.gmap
     assert float((gmap.instance_ids >= 0).float().mean()) > 0.95

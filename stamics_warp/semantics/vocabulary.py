@@ -11,7 +11,7 @@ from importlib import resources
 import numpy as np
 
 #: Indoor words and the ImageNet-1k classes that fold into each (ImageNet's names as in
-#: data/imagenet_classes.txt). A class listed nowhere keeps its own name as its word.
+#: imagenet_classes.txt beside this module). A class listed nowhere keeps its own name as its word.
 VOCABULARY: dict[str, tuple[str, ...]] = {
     "monitor": ("monitor", "screen", "desktop computer", "television", "home theater"),
     "laptop": ("laptop", "notebook", "hand-held computer"),
@@ -75,7 +75,7 @@ SYNONYMS: dict[str, tuple[str, ...]] = {
     "heater": ("radiator",),
 }
 
-IMAGENET_CLASSES_FILE = "data/imagenet_classes.txt"
+IMAGENET_CLASSES_FILE = "imagenet_classes.txt"
 
 
 @lru_cache(maxsize=1)
