@@ -216,6 +216,17 @@ def test_instance_table_and_queries_on_the_finished_run(semantic_run, small_scen
     capsys.readouterr()
     assert query.main([str(out), "zebra crossing", "--no-render", "--no-export"]) == 1
     assert "no instance matches" in capsys.readouterr().out
+    # a pixel the map shows no instance at: said so, exit 1
+    import stamics_warp.semantics.query as q
+
+    real = q.render_instances
+    q.render_instances = lambda run, frame, device="cpu", width=None: (np.zeros_like(real(run, frame)[0]), None)
+    try:
+        capsys.readouterr()
+        assert query.main([str(out), "--pixel", "0", "1", "1", "--no-render", "--no-export"]) == 1
+        assert "no instance at pixel (1, 1) of frame 0" in capsys.readouterr().out
+    finally:
+        q.render_instances = real
     assert query.main([str(out), "  "]) == 2
     assert query.main([str(out), "--pixel", "0", "5000", "1"]) == 2
     assert query.main([str(out), "--pixel", "99", "1", "1"]) == 2
