@@ -20,6 +20,7 @@ from stamics_warp.eval.trajectory import ate, write_tum
 from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import export_up
+from stamics_warp.memory import run_peaks
 from stamics_warp.render import RenderSettings, render_map
 from stamics_warp.run_folder import (
     MAP_PLY_NAME, MAP_USD_NAME, METRICS_NAME, RENDER_GLOB, RENDERS_DIR, SEMANTICS_STRIP, TRAJ_EST_NAME, TRAJ_GT_NAME,
@@ -359,6 +360,7 @@ def evaluate_run(out: Path, cfg, ds: RGBDDataset, gmap: GaussianMap, w2c: list[t
                        first_frame_mapping_seconds=float(stats[0]["mapping_s"]))
     if stats and all("semantics_s" in s for s in stats):
         metrics["semantics_seconds_per_frame"] = float(np.mean([s["semantics_s"] for s in stats]))
+    metrics.update(run_peaks(stats or [], device))
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise RuntimeError(f"refusing to write non-finite metrics {bad} to {out / METRICS_NAME}")

@@ -25,6 +25,7 @@ from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
 from stamics_warp.mapping import SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
+from stamics_warp.memory import memory_peaks, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
 from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, check_run_folder
@@ -342,6 +343,7 @@ def run_slam(
                 semantics.release(kf.index)
 
     startup_s = warm_up(cfg, device)
+    reset_peaks(device)
     bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
                dynamic_ncols=True)
     t_start = time.perf_counter()
@@ -453,7 +455,7 @@ def run_slam(
         state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
                             "tracking_s": t_track, "semantics_s": t_sem, "mapping_s": t_end - t_map, "frame_s": dt,
                             "gaussians": len(state.gmap), "added": added,
-                            "mapping_loss": map_stats["loss"]})
+                            "mapping_loss": map_stats["loss"], **memory_peaks(device)})
         if i == 0:
             state.stats[0]["startup_s"] = startup_s  # slam.warm_up, before frame 0
         state.next_frame = i + 1

@@ -60,6 +60,10 @@ def test_outputs_written(full_run):
     for name in ("metrics.json", "traj_est.txt", "traj_gt.txt", "trajectory.png", "checkpoint.pt", "map.ply", "config.yaml"):
         assert (out / name).is_file(), name
     assert list((out / "renders").glob("*.png"))
+    m = full_run.metrics  # memory high-water marks (MiB): the host's on the CPU, no GPU figures
+    assert m["host_peak_rss_mib"] > 0 and m["torch_peak_mib"] is None and m["warp_mempool_peak_mib"] is None
+    stats = torch.load(out / "checkpoint.pt", weights_only=True)["stats"]  # and every frame's
+    assert len(stats) == FRAMES and all(s["host_peak_rss_mib"] > 0 for s in stats)
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"ate_rmse_cm", "ate_mean_cm", "psnr_db", "ssim", "depth_l1_cm", "seconds_per_frame",
             "first_frame_seconds", "seconds_per_frame_after_first", "mapping_seconds_per_frame",

@@ -1,0 +1,55 @@
+"""Memory high-water marks (stamics_warp.memory): what metrics.json and every frame report."""
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from stamics_warp.memory import KEYS, memory_peaks, reset_peaks, run_peaks
+
+
+def _current_rss_mib() -> float:
+    pages = int(Path("/proc/self/statm").read_text().split()[1])
+    import resource
+
+    return pages * resource.getpagesize() / 2**20
+
+
+def test_cpu_peaks_have_the_host_figure_only():
+    peaks = memory_peaks("cpu")
+    assert set(peaks) == set(KEYS)
+    assert peaks["torch_peak_mib"] is None and peaks["warp_mempool_peak_mib"] is None
+    assert peaks["host_peak_rss_mib"] > 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm")
+def test_host_peak_covers_what_the_process_holds():
+    block = torch.ones(64 * 2**20 // 4)  # 64 MiB, touched
+    now = _current_rss_mib()
+    assert memory_peaks("cpu")["host_peak_rss_mib"] >= now - 1.0
+    del block
+
+
+def test_run_peaks_take_the_largest_frame_and_pass_over_old_frames():
+    stats = [{"frame": 0}, {"frame": 1, "torch_peak_mib": 10.0, "host_peak_rss_mib": 1e9},
+             {"frame": 2, "torch_peak_mib": 30.0, "host_peak_rss_mib": 5.0}]
+    peaks = run_peaks(stats, "cpu")
+    assert peaks["torch_peak_mib"] == 30.0  # from the frames: the CPU has no figure now
+    assert peaks["host_peak_rss_mib"] == 1e9  # an earlier (resumed) part of the run held more
+    assert peaks["warp_mempool_peak_mib"] is None
+    assert run_peaks([], "cpu")["host_peak_rss_mib"] > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_peaks_see_torch_and_warp_allocations():
+    import warp as wp
+
+    wp.init()
+    reset_peaks("cuda")
+    block = torch.empty(256 * 2**20, dtype=torch.uint8, device="cuda")
+    arr = wp.zeros(256 * 2**20, dtype=wp.uint8, device="cuda:0")
+    peaks = memory_peaks("cuda")
+    assert peaks["torch_peak_mib"] >= 256
+    if wp.is_mempool_enabled("cuda:0"):
+        assert peaks["warp_mempool_peak_mib"] >= 256
+    del block, arr
