@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'rank':>4}  {'instance':28s} {'score':>6} {'Gaussians':>10}  why")
     for k, m in enumerate(matches, 1):
         print(f"{k:4d}  {m.instance.name:28s} {m.score:6.2f} {m.instance.gaussians:10,d}  {m.reason}")
+    sys.stdout.flush()  # the answer is on screen before the render and the exports import torch
 
     out = args.out or args.run / "queries" / _slug(label)
     try:
