@@ -7,15 +7,19 @@ Three figures, because a run's memory lives in three places:
   (``wp.get_mempool_used_mem_high``: the rasterizer's sort keys, tile ranges, staged buffers);
 - ``host_peak_rss_mib``: the process's peak resident set on the host (``getrusage``), the one
   figure that means something on the CPU.
-The GPU figures are ``None`` on the CPU (and where Warp's mempool is off). All are peaks since the
+The GPU figures are ``None`` on the CPU (and where Warp's mempool is off), the host's on Windows. All are peaks since the
 process started (torch's since :func:`reset_peaks`), so a resumed run reports its own part.
 """
 from __future__ import annotations
 
-import resource
 import sys
 
 import torch
+
+try:
+    import resource  # POSIX only
+except ImportError:  # Windows: no host figure
+    resource = None
 
 MIB = 1024.0 * 1024.0
 KEYS = ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib")
@@ -28,8 +32,11 @@ def reset_peaks(device: torch.device | str) -> None:
         torch.cuda.reset_peak_memory_stats(device)
 
 
-def host_peak_rss_mib() -> float:
-    """The process's peak resident set size in MiB (ru_maxrss: KiB on Linux, bytes on macOS)."""
+def host_peak_rss_mib() -> float | None:
+    """The process's peak resident set size in MiB (ru_maxrss: KiB on Linux, bytes on macOS;
+    None where there is no ``resource`` module)."""
+    if resource is None:
+        return None
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / MIB if sys.platform == "darwin" else peak / 1024.0
 

@@ -301,7 +301,7 @@ def run_slam(
     semantics = None
     if cfg.semantics.enabled:
         # on a GPU the frames are segmented beside tracking (a worker thread): the host waits there
-        semantics = MapSemantics(cfg.semantics, device, out, labels=getattr(ds, "labels", None),
+        semantics = MapSemantics(cfg.semantics.backends_on(device), device, out, labels=getattr(ds, "labels", None),
                                  background=device.type == "cuda")
         if state is not None:
             semantics.load_state_dict(state.semantics, source=str(ckpt_path))

@@ -247,3 +247,40 @@ def test_naming_without_the_package(monkeypatch):
     assert build_classifier(SemanticsConfig(naming=NamingConfig(mode="never"))) is None
     with pytest.raises(ValueError):
         NamingConfig(mode="sometimes")
+
+
+def test_networks_run_on_the_runs_device(monkeypatch):
+    """backend_device auto: the SLAM loop's device (a GPU run classifies on the GPU); explicit
+    values pin it; anything else is refused naming the key."""
+    from stamics_warp.semantics.naming import build_classifier
+
+    import stamics_warp.semantics.backends.efficientnet as eff
+
+    seen = []
+    monkeypatch.setattr(eff, "load_efficientnet_lite0", lambda weights, device: seen.append(device) or torch.nn.Linear(1, 1))
+    build_classifier(SemanticsConfig().backends_on("cuda:1"))
+    build_classifier(SemanticsConfig(backend_device="cpu").backends_on("cuda"))
+    assert seen == ["cuda:1", "cpu"]
+    auto = SemanticsConfig()
+    assert auto.backend_device == "auto" and auto.network_device == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert auto.backends_on(torch.device("cpu")).network_device == "cpu"
+    for key, bad in (("backend_device", "gpu"), ("device", "auto"), ("device", "cuda:x")):
+        with pytest.raises(ValueError, match=f"semantics.{key} must be"):
+            SemanticsConfig(**{key: bad})
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_lite0_on_cuda_classifies_as_on_the_cpu(lite0):
+    import copy
+
+    from stamics_warp.semantics.backends.efficientnet import EfficientNetEncoder
+    from stamics_warp.semantics.config import EfficientNetEncoderConfig
+    from stamics_warp.semantics.masks import masks_from_instance_map
+
+    frame = orbit(1, INTR)[0]
+    masks = masks_from_instance_map(frame.instance_ids)[0]
+    ecfg = EfficientNetEncoderConfig(crop_size=96, appearance_weight=1.0)
+    cpu = EfficientNetEncoder(lite0, ecfg, geometry=None).classify(frame, masks)
+    gpu = EfficientNetEncoder(copy.deepcopy(lite0).to("cuda"), ecfg, geometry=None).classify(frame, masks)
+    assert gpu.device.type == "cpu"  # results come back to the host
+    torch.testing.assert_close(gpu, cpu, atol=1e-3, rtol=0)

@@ -247,12 +247,12 @@ class BallClassifier:
 
 
 def test_classifier_names_flow_into_classes_and_the_instance_table(small_scene, tmp_path):  # noqa: F811
-    from stamics_warp.semantics.config import SemanticsConfig
+    from stamics_warp.semantics.config import NamingConfig, SemanticsConfig
     from stamics_warp.semantics.frontend import SemanticFrontEnd
     from stamics_warp.semantics.map_semantics import MapSemantics, NameSource
 
     ds = open_dataset(DatasetKind.GENERATED, small_scene, LoadOptions())
-    cfg = SemanticsConfig(segmenter="gt", window_size=3)
+    cfg = SemanticsConfig(segmenter="gt", window_size=3, naming=NamingConfig(every=1))  # every frame's masks
     sem = MapSemantics(cfg, torch.device("cpu"), tmp_path, labels=None,
                        frontend=SemanticFrontEnd(cfg, classifier=BallClassifier()))
     for i in range(FRAMES):

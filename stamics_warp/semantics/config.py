@@ -1,7 +1,8 @@
 """Configuration of the semantic front end (segmenter, encoder, consistency graph)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import re
+from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
 from typing import Any
 
@@ -146,7 +147,9 @@ class NamingConfig:
             without it). Names from the data's labels.json, where it has one, take precedence.
         every: classify the masks of every this-many-th frame (with ``encoder: efficientnet`` the
             probabilities come with the features at no cost; otherwise each classified frame
-            costs one more network pass).
+            costs one more network pass per mask: room0's 16 masks a frame took 3.0 s on the
+            2-core CPU VM, hence every 5th frame by default; the views of an instance are
+            aggregated, and one seen in 10 frames still gets two).
         min_confidence: an instance whose best word has less aggregated probability keeps
             ``instance_<id>`` (its candidate words still answer queries).
         samples: pixels of each mask remembered to find, once its window closes, which final
@@ -158,7 +161,7 @@ class NamingConfig:
     """
 
     mode: NamingMode = NamingMode.AUTO
-    every: int = 1
+    every: int = 5
     min_confidence: float = 0.2
     samples: int = 32
     indoor_only: bool = True
@@ -230,7 +233,11 @@ class SemanticsConfig:
             frames (not only the instances committed before the window).
         memory_size: features kept per instance (a FIFO memory bank) for matching.
         min_mask_area: masks with fewer pixels are dropped (with a warning naming the frame).
-        device: torch device of the graph and of the network backends.
+        device: torch device of the instance tracker and the consistency graph (small tensors:
+            the CPU).
+        backend_device: torch device of the network backends (SAM, SAM2, CLIP / OpenCLIP,
+            EfficientNet-Lite0): ``auto`` is the run's device inside the SLAM loop (a GPU run
+            runs its networks on the GPU), elsewhere CUDA where present, else the CPU.
         num_threads: torch CPU threads while the front end runs (its tensors are small; more
             threads only spin on a busy machine); None leaves torch's setting alone. Use None
             with the network backends on the CPU.
@@ -274,6 +281,7 @@ class SemanticsConfig:
     memory_size: int = 16
     min_mask_area: int = 64
     device: str = "cpu"
+    backend_device: str = "auto"
     num_threads: int | None = 1
     use_pose: bool = True
     rgbd: RGBDSegmenterConfig = field(default_factory=RGBDSegmenterConfig)
@@ -329,6 +337,26 @@ class SemanticsConfig:
                 raise ValueError(f"semantics.{name} must be in [0, 1], got {getattr(self, name)}")
         if not 0.0 < self.decode_min_dot <= 1.0:
             raise ValueError(f"semantics.decode_min_dot must be in (0, 1], got {self.decode_min_dot}")
+        for name in ("device", "backend_device"):
+            value = getattr(self, name)
+            if not (value in ("cpu", "cuda") or (name == "backend_device" and value == "auto")
+                    or re.fullmatch(r"cuda:\d+", str(value))):
+                allowed = "auto, cpu, cuda or cuda:N" if name == "backend_device" else "cpu, cuda or cuda:N"
+                raise ValueError(f"semantics.{name} must be {allowed}, got {value!r}")
+
+    def backends_on(self, run_device) -> "SemanticsConfig":
+        """This config with ``backend_device: auto`` resolved to ``run_device`` (the SLAM loop's)."""
+        return replace(self, backend_device=str(run_device)) if self.backend_device == "auto" else self
+
+    @property
+    def network_device(self) -> str:
+        """Where the network backends run: ``backend_device``, ``auto`` outside the SLAM loop
+        being CUDA where present, else the CPU."""
+        if self.backend_device != "auto":
+            return self.backend_device
+        import torch  # lazy: configs are read where torch is not needed
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
 
     @property
     def match_tau(self) -> float:

@@ -81,7 +81,7 @@ class ClipEncoder:
 
     @classmethod
     def from_config(cls, cfg: SemanticsConfig) -> "ClipEncoder":
-        model = load_openclip(cfg.clip_model, cfg.clip_checkpoint, cfg.encoder, cfg.device)
+        model = load_openclip(cfg.clip_model, cfg.clip_checkpoint, cfg.encoder, cfg.network_device)
         tokenizer = None
         try:
             import open_clip

@@ -100,7 +100,7 @@ class EfficientNetEncoder:
         from stamics_warp.semantics.features import HandcraftedEncoder
 
         ecfg = cfg.efficientnet
-        model = load_efficientnet_lite0(ecfg.weights, cfg.device)
+        model = load_efficientnet_lite0(ecfg.weights, cfg.network_device)
         geometry = None
         if ecfg.appearance_weight < 1.0:
             geometry = HandcraftedEncoder(replace(cfg.handcrafted, colour_weight=0.0), use_pose=cfg.use_pose)

@@ -152,7 +152,7 @@ class SamSegmenter(_AutomaticMaskSegmenter):
 
     @classmethod
     def from_config(cls, cfg: SemanticsConfig) -> "SamSegmenter":
-        model = load_sam(cfg.sam_checkpoint, cfg.sam_model_type, cfg.device)
+        model = load_sam(cfg.sam_checkpoint, cfg.sam_model_type, cfg.network_device)
         return cls(model, cfg.points_per_side, cfg.pred_iou_thresh, cfg.stability_score_thresh)
 
 
@@ -327,5 +327,5 @@ class Sam2Segmenter(_AutomaticMaskSegmenter):
 
     @classmethod
     def from_config(cls, cfg: SemanticsConfig) -> "Sam2Segmenter":
-        model = load_sam2(cfg.sam2_checkpoint, cfg.sam2_config, cfg.device)
+        model = load_sam2(cfg.sam2_checkpoint, cfg.sam2_config, cfg.network_device)
         return cls(model, cfg.points_per_side, cfg.pred_iou_thresh, cfg.stability_score_thresh)
