@@ -63,3 +63,24 @@ def write_semantic_nerf(src: ReplicaDataset, root: Path) -> Path:
         cv2.imwrite(str(root / "semantic_instance" / f"semantic_instance_{n}.png"), f.instance_ids.astype(np.uint16))
     write_traj_txt(root / "traj_w_c.txt", src.gt_c2w())
     return root
+
+
+def write_binary_ply(path: Path, verts, faces, colours=None, endian="<", face_n=3):
+    """A binary PLY triangle mesh (optional uchar RGB + alpha); ``face_n`` the list length written."""
+    fmt = "binary_little_endian" if endian == "<" else "binary_big_endian"
+    head = ["ply", f"format {fmt} 1.0", f"element vertex {len(verts)}", "property float x", "property float y",
+            "property float z"]
+    vdt = [("x", endian + "f4"), ("y", endian + "f4"), ("z", endian + "f4")]
+    if colours is not None:
+        head += ["property uchar red", "property uchar green", "property uchar blue", "property uchar alpha"]
+        vdt += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+    head += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    v = np.zeros(len(verts), dtype=vdt)
+    v["x"], v["y"], v["z"] = np.asarray(verts, dtype=np.float32).T
+    if colours is not None:
+        v["red"], v["green"], v["blue"] = np.asarray(colours).T
+        v["alpha"] = 255
+    f = np.zeros(len(faces), dtype=[("n", "u1"), ("idx", endian + "i4", (3,))])
+    f["n"], f["idx"] = face_n, faces
+    path.write_bytes(("\n".join(head) + "\n").encode() + v.tobytes() + f.tobytes())
+    return path

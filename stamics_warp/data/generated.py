@@ -32,7 +32,8 @@ from stamics_warp.atomic import write_text
 from stamics_warp.camera import Intrinsics
 from stamics_warp.data.labels import SceneLabels
 from stamics_warp.data.procedural import SCENE_CLASSES, LayoutSpec, RoomScene, build_room, lambert
-from stamics_warp.data.raycast import RayCaster, interpolate_vertex_attribute
+from stamics_warp.data.mesh import read_triangle_mesh
+from stamics_warp.data.raycast import interpolate_vertex_attribute, make_ray_caster
 from stamics_warp.data.replica import REPLICA_DEPTH_SCALE, read_cam_params, write_cam_params
 from stamics_warp.data.sensor_noise import NoiseSpec, add_depth_noise, add_rgb_noise
 from stamics_warp.data.trajectory import TrajectorySpec, read_traj_txt, smooth_trajectory, write_traj_txt
@@ -177,7 +178,7 @@ class SceneRenderer:
 
     def __init__(self, room: RoomScene, intrinsics: Intrinsics) -> None:
         self.room = room
-        self.caster = RayCaster(intrinsics)
+        self.caster = make_ray_caster(intrinsics)
         self._meshes = []
         self._flat_shade: list[np.ndarray | None] = []
         for inst in room.instances:
@@ -415,21 +416,9 @@ def render_mesh_sequence(
     Returns:
         ``out_dir`` as a Path.
     """
-    import open3d as o3d
-
     mesh_path, traj_path, out_dir = Path(mesh_path), Path(traj_path), Path(out_dir)
-    if not mesh_path.is_file():
-        raise FileNotFoundError(f"mesh not found: {mesh_path}")
-    mesh = o3d.t.io.read_triangle_mesh(str(mesh_path))
-    if mesh.vertex.positions.shape[0] == 0 or "indices" not in mesh.triangle:
-        raise ValueError(f"{mesh_path}: cannot read a triangle mesh (no vertices or no faces)")
-    vertices = mesh.vertex.positions.numpy().astype(np.float64)
-    triangles = mesh.triangle.indices.numpy().astype(np.int64)
-    if "colors" in mesh.vertex:
-        colors = mesh.vertex.colors.numpy().astype(np.float64)
-        if mesh.vertex.colors.dtype == o3d.core.uint8:
-            colors /= 255.0
-    else:
+    vertices, triangles, colors = read_triangle_mesh(mesh_path)
+    if colors is None:
         colors = np.full((len(vertices), 3), 0.7)
     if intrinsics is None:
         candidates = [traj_path.parent / "cam_params.json", traj_path.parent.parent / "cam_params.json"]
@@ -441,7 +430,7 @@ def render_mesh_sequence(
     if len(poses) == 0:
         raise ValueError(f"{traj_path}: start={start} end={end} stride={stride} selects no pose")
     results = _prepare_output(out_dir)
-    caster = RayCaster(intrinsics)
+    caster = make_ray_caster(intrinsics)
     caster.add_mesh(vertices, triangles)
     writer = _FrameWriter(results, rgb_format, 95)
     try:
