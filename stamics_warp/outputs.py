@@ -68,9 +68,13 @@ def evaluate_rendering(
     images, depth L1 over valid pixels (SplaTAM evaluates every 5th frame on Replica, only the
     first on TUM and ScanNet). Returns (metrics, [(frame, picture)] for a few frames).
     """
-    from stamics_warp.eval.lpips import lpips
+    from stamics_warp.eval.lpips import MIN_SIDE, lpips
 
     model = _lpips_model(device)
+    if model is not None and min(ds.intrinsics.width, ds.intrinsics.height) < MIN_SIDE:
+        warnings.warn(f"LPIPS needs images of at least {MIN_SIDE}x{MIN_SIDE}, these are "
+                      f"{ds.intrinsics.width}x{ds.intrinsics.height}: reported as null", stacklevel=2)
+        model = None
     rows = {"psnr_db": [], "ssim": [], "ms_ssim": [], "lpips": [], "depth_l1_cm": []}
     ref_rows = {"splatam_psnr_db": [], "splatam_ms_ssim": [], "splatam_lpips": [], "splatam_depth_l1_cm": []}
     pictures = []

@@ -1,0 +1,126 @@
+#!/usr/bin/env python
+"""Long runs: seconds per frame, memory and the Gaussian count against the frame index.
+
+Renders a mesh along its trajectory (make_scene's mesh mode; Warp's ray caster on a GPU, so no
+Open3D is needed there), runs the SLAM loop on it into OUT/run, and writes beside it:
+long_run.png (three panels against the frame index), long_run.md (a table per window of frames and
+the verdicts) and long_run.json.
+
+    python scripts/benchmark_long_run.py --device cuda                         # office0, 2000 frames, 600x340
+    python scripts/benchmark_long_run.py --frames 40 --width 150 --height 85 --device cpu --window 10
+    python scripts/benchmark_long_run.py --device cuda --resume                # continue an interrupted run
+
+Flat: every window of frames after frame 0 within 1.5x of the first window's mean s/frame (frame
+0 runs the longer first-frame mapping). The scene is rendered once into --scene and reused while
+its mesh, trajectory, size and frame count are the same.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "replica"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mesh", type=Path, default=DATA / "office0_mesh.ply", help="vertex-coloured triangle mesh (PLY)")
+    ap.add_argument("--traj", type=Path, default=DATA / "office0" / "traj.txt",
+                    help="camera-to-world poses (Replica traj.txt), cam_params.json beside it or one folder up")
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--width", type=int, default=600)
+    ap.add_argument("--height", type=int, default=340)
+    ap.add_argument("--scene", type=Path, default=None, help="where the rendered scene goes (default outputs/scenes/<mesh>_<W>x<H>_<frames>)")
+    ap.add_argument("--cfg", default="replica", help="SLAM config (default: replica)")
+    ap.add_argument("--out", type=Path, default=Path("outputs/long_run"))
+    ap.add_argument("--device", default=None, help="cpu, cuda or auto")
+    ap.add_argument("--window", type=int, default=100, help="frames per row of the table")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--resume", action="store_true", help="continue the run in OUT/run")
+    ap.add_argument("--overwrite", action="store_true", help="replace the run in OUT/run")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+def scene_for(args) -> Path:
+    """The rendered scene: reused when its scene.json describes this mesh, trajectory, size and length."""
+    from stamics_warp.data.generated import render_mesh_sequence
+    from stamics_warp.data.replica import read_cam_params
+
+    for path, what in ((args.mesh, "--mesh"), (args.traj, "--traj")):
+        if not path.is_file():
+            raise FileNotFoundError(f"{what} {path} not found")
+    scene = args.scene or Path("outputs/scenes") / f"{args.mesh.stem}_{args.width}x{args.height}_{args.frames}"
+    description = scene / "scene.json"
+    if description.is_file():
+        old = json.loads(description.read_text())
+        if (old.get("mesh"), old.get("traj"), old.get("end")) == (str(args.mesh), str(args.traj), args.frames):
+            _, (w, h) = _scene_size(scene, read_cam_params)
+            if (w, h) == (args.width, args.height):
+                return scene
+    cam = next((c for c in (args.traj.parent / "cam_params.json", args.traj.parent.parent / "cam_params.json")
+                if c.is_file()), None)
+    if cam is None:
+        raise FileNotFoundError(f"no cam_params.json beside {args.traj} or one folder up")
+    native, _ = read_cam_params(cam)
+    return render_mesh_sequence(args.mesh, args.traj, scene, native.scaled(args.width, args.height), end=args.frames,
+                                progress=not args.no_progress)
+
+
+def _scene_size(scene: Path, read_cam_params):
+    intr, _ = read_cam_params(scene / "cam_params.json")
+    return intr, (intr.width, intr.height)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.frames < 2 or args.window < 1:
+        print("error: --frames must be >= 2 and --window >= 1", file=sys.stderr)
+        return 2
+
+    import torch
+
+    from stamics_warp.atomic import write_image, write_text
+    from stamics_warp.config import ConfigError, load_config
+    from stamics_warp.eval.long_run import FLAT_RATIO, frame_windows, is_flat, long_run_picture, windows_json, windows_table
+    from stamics_warp.run_folder import CHECKPOINT_NAME
+    from stamics_warp.slam import SLAMDiverged, run_slam
+
+    try:
+        scene = scene_for(args)
+        overrides = [f"data.root={scene}", "data.kind=replica", *args.overrides]
+        cfg = load_config(args.cfg, overrides + ([f"device={args.device}"] if args.device else []))
+        result = run_slam(cfg, args.out / "run", max_frames=args.frames, resume=args.resume, overwrite=args.overwrite,
+                          progress=not args.no_progress)
+    except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    stats = torch.load(args.out / "run" / CHECKPOINT_NAME, weights_only=True)["stats"]
+    rows = frame_windows(stats, args.window)
+    m = result.metrics
+    flat = is_flat(rows)
+    peak = {k: m.get(k) for k in ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib")}
+    summary = [
+        f"{len(stats)} frames of {scene} ({args.width}x{args.height}), config {args.cfg}, device {m.get('device', cfg.device)}",
+        f"ATE RMSE {m.get('ate_rmse_cm', float('nan')):.3f} cm, PSNR {m.get('psnr_db', float('nan')):.2f} dB, "
+        f"{m['seconds_per_frame']:.3f} s/frame",
+        f"time per frame {'flat' if flat else 'NOT flat'}: the slowest window is "
+        f"{max((r.ratio for r in rows), default=1.0):.2f}x the first (bound {FLAT_RATIO}x)",
+        "peak memory (MiB): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
+        f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end" if rows else "",
+    ]
+    table = windows_table(rows)
+    print("\n".join(summary) + "\n\n" + table)
+    write_text(args.out / "long_run.md", "\n\n".join(["\n".join(f"- {s}" for s in summary if s), table]) + "\n")
+    write_text(args.out / "long_run.json", json.dumps({"flat": flat, "bound": FLAT_RATIO, "window": args.window,
+                                                       "peaks_mib": peak, "windows": windows_json(rows)}, indent=2))
+    write_image(args.out / "long_run.png", long_run_picture(stats, rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
