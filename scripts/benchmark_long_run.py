@@ -59,8 +59,8 @@ def scene_for(args) -> Path:
     if description.is_file():
         old = json.loads(description.read_text())
         if (old.get("mesh"), old.get("traj"), old.get("end")) == (str(args.mesh), str(args.traj), args.frames):
-            _, (w, h) = _scene_size(scene, read_cam_params)
-            if (w, h) == (args.width, args.height):
+            intr, _ = read_cam_params(scene / "cam_params.json")
+            if (intr.width, intr.height) == (args.width, args.height):
                 return scene
     cam = next((c for c in (args.traj.parent / "cam_params.json", args.traj.parent.parent / "cam_params.json")
                 if c.is_file()), None)
@@ -69,11 +69,6 @@ def scene_for(args) -> Path:
     native, _ = read_cam_params(cam)
     return render_mesh_sequence(args.mesh, args.traj, scene, native.scaled(args.width, args.height), end=args.frames,
                                 progress=not args.no_progress)
-
-
-def _scene_size(scene: Path, read_cam_params):
-    intr, _ = read_cam_params(scene / "cam_params.json")
-    return intr, (intr.width, intr.height)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,6 +82,7 @@ def windows_table(rows: list[FrameWindow]) -> str:
 
 
 def windows_json(rows: list[FrameWindow]) -> list[dict]:
+    """The windows as plain dicts (long_run.json)."""
     return [asdict(r) for r in rows]
 
 
