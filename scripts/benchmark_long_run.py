@@ -48,7 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def scene_for(args) -> Path:
     """The rendered scene: reused when its scene.json describes this mesh, trajectory, size and length."""
-    from stamics_warp.data.generated import render_mesh_sequence
+    from stamics_warp.data.generated import mesh_sequence_camera, render_mesh_sequence
     from stamics_warp.data.replica import read_cam_params
 
     for path, what in ((args.mesh, "--mesh"), (args.traj, "--traj")):
@@ -62,13 +62,8 @@ def scene_for(args) -> Path:
             intr, _ = read_cam_params(scene / "cam_params.json")
             if (intr.width, intr.height) == (args.width, args.height):
                 return scene
-    cam = next((c for c in (args.traj.parent / "cam_params.json", args.traj.parent.parent / "cam_params.json")
-                if c.is_file()), None)
-    if cam is None:
-        raise FileNotFoundError(f"no cam_params.json beside {args.traj} or one folder up")
-    native, _ = read_cam_params(cam)
-    return render_mesh_sequence(args.mesh, args.traj, scene, native.scaled(args.width, args.height), end=args.frames,
-                                progress=not args.no_progress)
+    return render_mesh_sequence(args.mesh, args.traj, scene, mesh_sequence_camera(args.traj, args.width, args.height),
+                                end=args.frames, progress=not args.no_progress)
 
 
 def main(argv: list[str] | None = None) -> int:

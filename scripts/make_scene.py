@@ -16,8 +16,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from stamics_warp.data.generated import ImageFormat, SceneSpec, generate_scene, render_mesh_sequence  # noqa: E402
-from stamics_warp.data.replica import read_cam_params  # noqa: E402
+from stamics_warp.data.generated import (  # noqa: E402
+    ImageFormat, SceneSpec, generate_scene, mesh_sequence_camera, render_mesh_sequence)
 from stamics_warp.data.sensor_noise import NoiseSpec  # noqa: E402
 
 
@@ -51,16 +51,7 @@ def _run(p: argparse.ArgumentParser, args: argparse.Namespace, fmt: ImageFormat,
     if args.mesh is not None or args.traj is not None:
         if args.mesh is None or args.traj is None:
             p.error("mesh mode needs both --mesh and --traj")
-        intr = None
-        if args.width or args.height:
-            cam = next((c for c in (args.traj.parent / "cam_params.json", args.traj.parent.parent / "cam_params.json")
-                        if c.is_file()), None)
-            if cam is None:
-                p.error("--width/--height in mesh mode rescale cam_params.json, which was not found beside --traj")
-            native, _ = read_cam_params(cam)
-            w = args.width or round(native.width * args.height / native.height)
-            h = args.height or round(native.height * args.width / native.width)
-            intr = native.scaled(w, h)
+        intr = mesh_sequence_camera(args.traj, args.width, args.height)
         end = None if args.frames is None else args.frames * args.stride
         return render_mesh_sequence(args.mesh, args.traj, args.out, intr, end=end, stride=args.stride, noise=noise,
                                     seed=args.seed, rgb_format=fmt, progress=True)

@@ -383,6 +383,27 @@ def ensure_default_scene(path: str | Path, spec: SceneSpec | None = None, progre
 
 
 # ----------------------------------------------------------------------------- mesh mode
+def mesh_sequence_camera(traj_path: str | Path, width: int | None = None, height: int | None = None) -> Intrinsics:
+    """The camera of a mesh sequence: ``cam_params.json`` beside ``traj_path`` or one folder up
+    (Replica's layout), rescaled to ``width`` x ``height`` (one of them given: the other keeps the
+    aspect ratio; neither: the native size).
+
+    Raises:
+        FileNotFoundError naming both places looked at.
+    """
+    traj_path = Path(traj_path)
+    candidates = [traj_path.parent / "cam_params.json", traj_path.parent.parent / "cam_params.json"]
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        raise FileNotFoundError(f"no cam_params.json at {candidates[0]} or {candidates[1]}")
+    native, _ = read_cam_params(found)
+    if not (width or height):
+        return native
+    w = width or round(native.width * height / native.height)
+    h = height or round(native.height * width / native.width)
+    return native.scaled(w, h)
+
+
 def render_mesh_sequence(
     mesh_path: str | Path,
     traj_path: str | Path,
@@ -421,11 +442,7 @@ def render_mesh_sequence(
     if colors is None:
         colors = np.full((len(vertices), 3), 0.7)
     if intrinsics is None:
-        candidates = [traj_path.parent / "cam_params.json", traj_path.parent.parent / "cam_params.json"]
-        found = next((c for c in candidates if c.is_file()), None)
-        if found is None:
-            raise FileNotFoundError(f"no intrinsics given and no cam_params.json at {candidates[0]} or {candidates[1]}")
-        intrinsics, _ = read_cam_params(found)
+        intrinsics = mesh_sequence_camera(traj_path)
     poses = read_traj_txt(traj_path)[start:end:stride]
     if len(poses) == 0:
         raise ValueError(f"{traj_path}: start={start} end={end} stride={stride} selects no pose")
