@@ -11,7 +11,8 @@ target is S_updated (``semantic_l1``).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 
@@ -137,6 +138,59 @@ class SemanticLoss:
 
 
 @dataclass
+class LateTarget:
+    """The current frame's semantic target, made on the host while the GPU runs the frame's first
+    mapping iterations (the SLAM loop's overlapped pipeline, SemanticsConfig.pipeline).
+
+    Until ``at_iteration`` the current frame maps without a target; then ``resolve()`` labels it
+    (once: a rerun of the iterations after a budget overflow reuses its answer), ``apply`` edits
+    the Gaussians' channels in the light of it (merged ids recoded, unlabelled Gaussians given
+    their pixel's code) and the target joins the remaining iterations.
+
+    Attributes:
+        at_iteration: the iteration before which the target is made (capped at the iterations).
+        resolve: () -> the target (SemanticTarget) or None (the frame skipped for semantics).
+        apply: (features [N, C], means [N, 3], target or None) -> [N, C] the channels to continue with.
+    """
+
+    at_iteration: int
+    resolve: Callable[[], object]
+    apply: Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
+    _resolved: bool = field(default=False, init=False)
+    _target: object = field(default=None, init=False)
+
+    def target(self):
+        if not self._resolved:
+            self._target, self._resolved = self.resolve(), True
+        return self._target
+
+
+class _CodeTables:
+    """The codes' lookup tables (InstanceCodes.lookup) in buffers with spare room, refilled in
+    place when instances are added, so that a captured iteration (StepGraph) keeps reading them."""
+
+    def __init__(self, codes: InstanceCodes, device: torch.device) -> None:
+        self.codes, self.device = codes, device
+        self.lut = torch.zeros(0, dtype=torch.int64, device=device)  # [capacity]
+        self.table = torch.zeros(0, codes.channels, device=device)  # [capacity, C]
+        self.refresh()
+
+    def refresh(self) -> bool:
+        """Refill from the codes; True when the buffers had to be reallocated (graphs must be recaptured)."""
+        lut, table = self.codes.lookup(self.device)
+        grown = lut.numel() > self.lut.numel() or table.shape[0] > self.table.shape[0]
+        if grown:
+            self.lut = torch.zeros(max(256, 2 * lut.numel()), dtype=torch.int64, device=self.device)
+            self.table = torch.zeros(max(256, 2 * table.shape[0]), table.shape[1], device=self.device)
+        else:
+            self.lut.zero_()
+            self.table.zero_()
+        self.lut[: lut.numel()].copy_(lut)
+        self.table[: table.shape[0]].copy_(table)
+        return grown
+
+
+@dataclass
 class MappingResult:
     loss: float
     iterations: int
@@ -153,6 +207,7 @@ def map_frames(
     semantics: SemanticLoss | None = None,
     in_order: bool = False,
     features_only: bool = False,
+    late: LateTarget | None = None,
 ) -> MappingResult:
     """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
     ``iters`` iterations (default ``cfg.iters``).
@@ -164,14 +219,18 @@ def map_frames(
         features_only: step the semantic channels only, the geometry and colours stay (the
             consistency iterations when the semantic terms may not move the geometry: extra
             iterations over a window's frames alone cost TUM 1.1 dB PSNR, measured).
+        late: the current frame's (``frames[-1]``) target, made during the iterations
+            (LateTarget; needs ``semantics``); it is set on ``frames[-1].target``.
     """
+    if late is not None and semantics is None:
+        raise ValueError("a late target needs the semantic terms")
     iters = cfg.iters if iters is None else iters
     rng_state = generator.get_state()
 
     def series(budget):
         generator.set_state(rng_state)  # a rerun after an overflow draws the same keyframes
         return _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget, semantics, in_order,
-                             features_only)
+                             features_only, late)
 
     params, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
     for name in PARAM_NAMES:
@@ -180,7 +239,8 @@ def map_frames(
 
 
 def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, generator, iters: int, budget,
-                  semantics: SemanticLoss | None = None, in_order: bool = False, features_only: bool = False):
+                  semantics: SemanticLoss | None = None, in_order: bool = False, features_only: bool = False,
+                  late: LateTarget | None = None):
     if features_only and semantics is None:
         raise ValueError("features_only mapping needs the semantic terms")
     params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
@@ -198,8 +258,10 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
     device = gmap.means.device
     last_loss = torch.full((), float("nan"), device=device)
     unchecked = dataclasses.replace(settings, check_inputs=False)
+    if late is not None:
+        frames[-1].target = None  # until late.at_iteration, in every run of the series
     if semantics is not None:
-        lut, table = semantics.codes.lookup(device)  # [max_id + 1], [1 + K, C]
+        tables = _CodeTables(semantics.codes, device)
 
         def target_ids(kf: Keyframe) -> torch.Tensor:
             return kf.target.ids if kf.target is not None else torch.zeros_like(kf.depth, dtype=torch.int64)
@@ -214,7 +276,7 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
                      budget)
         loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
         if semantic:
-            total, count = semantic_l1(out.features, out.silhouette, table[lut[frame_ids]], frame_ids > 0,
+            total, count = semantic_l1(out.features, out.silhouette, tables.table[tables.lut[frame_ids]], frame_ids > 0,
                                        semantics.silhouette_threshold)
             loss = loss + frame_weight * total / count.clamp_min(1.0)
         last_loss.copy_(loss.detach())
@@ -226,7 +288,23 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
     plain = StepGraph(lambda first: step(first, False), device, enabled=replay)
     with_semantics = StepGraph(lambda first: step(first, True), device, enabled=replay) if semantics is not None else None
     loaded = len(frames) - 1
+
+    def take_late() -> None:
+        nonlocal with_semantics
+        target = late.target()
+        frames[-1].target = target
+        with torch.no_grad():
+            params["features"].copy_(late.apply(params["features"], params["means"], target))
+        if tables.refresh():
+            with_semantics = StepGraph(lambda first: step(first, True), device, enabled=replay)
+        if loaded == len(frames) - 1:
+            frame_ids.copy_(target_ids(frames[-1]))
+            frame_weight.fill_(semantics.frame_weight(frames[-1]))
+
+    late_at = min(late.at_iteration, iters) if late is not None else -1
     for it in range(iters):
+        if it == late_at:
+            take_late()
         index = it % len(frames) if in_order else int(torch.randint(0, len(frames), (1,), generator=generator))
         if index != loaded:
             kf = frames[index]
@@ -241,6 +319,8 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
             with_semantics()
         else:
             plain()
+    if late_at == iters:
+        take_late()
     return params, last_loss
 
 

@@ -24,7 +24,7 @@ from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
-from stamics_warp.mapping import SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
+from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
@@ -305,6 +305,8 @@ def run_slam(
                                  background=device.type == "cuda")
         if state is not None:
             semantics.load_state_dict(state.semantics, source=str(ckpt_path))
+    # overlapped: the front end's host work runs while the GPU runs the frame's first mapping iterations
+    overlapped = (semantics is not None and cfg.semantics.overlapped_on(device) and cfg.semantics.tracking_weight == 0)
 
     def semantic_loss() -> SemanticLoss | None:
         if semantics is None:
@@ -385,17 +387,19 @@ def run_slam(
         # the front end labels the frame with its tracked pose; the map's ids are its prior
         target = None
         t_sem = time.perf_counter()
+        late = None  # the overlapped pipeline: the frame is labelled during its mapping iterations
         if semantics is not None:
-            map_ids = None
-            if observed is not None:
-                map_ids = semantics.rendered_ids(observed.features, observed.silhouette, observed.depth, depth)
-            target = semantics.observe(frame, np.linalg.inv(w2c.detach().cpu().double().numpy()), map_ids)
-            merges = semantics.pop_merges()
-            if merges and state is not None:
-                state.gmap.features = semantics.recode_merged(state.gmap.features, merges)
-            if target is not None and state is not None:
-                state.gmap.features, _ = semantics.label_unlabelled(state.gmap.features, state.gmap.means, w2c, K,
-                                                                    target, depth)
+            pending = semantics.begin(frame, w2c, observed, depth)
+            if overlapped and i > 0 and i % cfg.mapping.every == 0:
+                late = overlapped_labels(semantics, pending, w2c, K, depth, cfg.semantics.overlap_iters)
+            else:
+                target = semantics.finish(pending)
+                merges = semantics.pop_merges()
+                if merges and state is not None:
+                    state.gmap.features = semantics.recode_merged(state.gmap.features, merges)
+                if target is not None and state is not None:
+                    state.gmap.features = semantics.label_unlabelled(state.gmap.features, state.gmap.means, w2c, K,
+                                                                     target, depth)
             if i > 0 and target is not None and cfg.semantics.tracking_weight > 0 and gt_origin is None:
                 codes = semantics.codes.encode(target.ids)
                 refined = refine_with_semantics(state.gmap, rgb, depth, K, w2c, cfg.tracking, settings,
@@ -408,6 +412,8 @@ def run_slam(
                     with torch.no_grad():
                         observed = render_map(state.gmap, w2c, K, settings)
         t_sem = time.perf_counter() - t_sem
+        # overlapped: new Gaussians start with zero channels and take their pixel's code once the
+        # frame is labelled (label_unlabelled in the mapping iterations)
         features_image = semantics.initial_features(target, depth.shape) if semantics is not None else None
 
         if i == 0:
@@ -427,16 +433,20 @@ def run_slam(
             state.gmap, added = densify(state.gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings, features_image,
                                         render_out=observed)
         current = Keyframe(i, w2c, rgb, depth, target)
-        if target is not None:
-            window[i] = current
         map_stats = {"loss": float("nan")}
         t_map = time.perf_counter()
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
             mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen,
-                              iters=cfg.mapping.first_frame_iters if i == 0 else None, semantics=semantic_loss())
+                              iters=cfg.mapping.first_frame_iters if i == 0 else None, semantics=semantic_loss(),
+                              late=late)
             map_stats = {"loss": mres.loss}
+            if late is not None:
+                target = current.target
+                t_sem += late.host_seconds
+        if target is not None:
+            window[i] = current
         if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
             keyframes.append(current)
             state.keyframe_ids.append(i)
@@ -487,6 +497,41 @@ def check_step(w2c: torch.Tensor, prev: torch.Tensor, i: int, cfg: SLAMConfig, c
     step = float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(prev)[:3, 3]).norm())
     if step > cfg.tracking.max_step_m:
         raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
+
+
+@dataclass
+class OverlappedLabels(LateTarget):
+    """LateTarget of the overlapped pipeline; ``host_seconds``: the host time it took."""
+
+    host_seconds: float = 0.0
+
+
+def overlapped_labels(semantics: MapSemantics, pending, w2c: torch.Tensor, K: Intrinsics, depth: torch.Tensor,
+                      at_iteration: int) -> OverlappedLabels:
+    """The frame's labels made at mapping iteration ``at_iteration`` (SemanticsConfig.pipeline):
+    the front end labels the frame, then the Gaussians' channels are recoded for the graph's merges
+    and those still without an instance take their pixel's code, as in the serial pipeline."""
+    late: OverlappedLabels
+
+    def resolve():
+        t0 = time.perf_counter()
+        target = semantics.finish(pending)
+        late.host_seconds += time.perf_counter() - t0
+        return target
+
+    merges: dict[int, int] = {}
+
+    def apply(features: torch.Tensor, means: torch.Tensor, target) -> torch.Tensor:
+        t0 = time.perf_counter()
+        merges.update(semantics.pop_merges())  # popped once; a rerun of the iterations reapplies them
+        features = semantics.recode_merged(features, merges)
+        if target is not None:
+            features = semantics.label_unlabelled(features, means, w2c, K, target, depth)
+        late.host_seconds += time.perf_counter() - t0
+        return features
+
+    late = OverlappedLabels(at_iteration, resolve, apply)
+    return late
 
 
 def decode_map(gmap: GaussianMap, semantics: MapSemantics) -> None:

@@ -10,11 +10,19 @@ from stamics_warp.config import MappingConfig
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.losses import semantic_l1
-from stamics_warp.mapping import SemanticLoss, map_frames
+from stamics_warp.mapping import LateTarget, SemanticLoss, map_frames
 from stamics_warp.render import render_map
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.config import SemanticsConfig
-from stamics_warp.semantics.map_semantics import MapSemantics, SemanticTarget, decode_id_image, encode_id_image
+from stamics_warp.semantics.map_semantics import (
+    MapSemantics,
+    SemanticTarget,
+    block_weights,
+    decode_id_image,
+    encode_id_image,
+    upsample_ids,
+    upsample_ids_like,
+)
 from stamics_warp.semantics.masks import mask_index_map, mask_overlaps
 from test_tracking import K, SETTINGS, observe, small_motion, wall_map
 
@@ -72,6 +80,55 @@ def test_mapping_fits_the_targets_codes():
     seen = ids > 0
     assert float(seen.float().mean()) > 0.9
     assert float((ids[seen] == halves()[seen]).float().mean()) > 0.97
+
+
+def test_a_late_target_joins_the_iterations_once_it_is_made():
+    """The overlapped pipeline: the current frame's target is made at iteration 10 of 60 (a new
+    instance id among them, so the code tables grow mid-run); before that the frame maps without
+    one, after it the target is on the keyframe, the Gaussians' channels are what ``apply`` made
+    them and the remaining iterations fit the target."""
+    codes = InstanceCodes(C)
+    codes.add([1])
+    gmap = semantic_wall(codes, torch.ones(K.height, K.width, dtype=torch.int64))
+    gmap.features = torch.zeros_like(gmap.features)
+    rgb, depth = observe(wall_map(), torch.eye(4))
+    frame = Keyframe(0, torch.eye(4), rgb, depth, None)
+    calls = []
+
+    def resolve():
+        calls.append("resolve")
+        codes.add([1, 2])  # the front end met a new instance
+        return SemanticTarget(halves(), updated=False)
+
+    def apply(features, means, target):
+        calls.append("apply")
+        assert target is not None and frame.target is target
+        return features + 0.0
+
+    cfg = MappingConfig(iters=60, lr_features=0.05, lr_means=0.0, lr_colors=0.0, lr_opacity=0.0, lr_log_radii=0.0)
+    late = LateTarget(10, resolve, apply)
+    map_frames(gmap, [frame], K, cfg, SETTINGS, torch.Generator().manual_seed(0), semantics=SemanticLoss(codes),
+               late=late)
+    assert calls == ["resolve", "apply"]
+    assert frame.target is late.target() and calls == ["resolve", "apply"]  # made once
+    ids = decoded_render(gmap, codes, torch.eye(4))
+    seen = ids > 0
+    assert float(seen.float().mean()) > 0.9
+    assert float((ids[seen] == halves()[seen]).float().mean()) > 0.97
+    with pytest.raises(ValueError, match="late target needs"):
+        map_frames(gmap, [frame], K, cfg, SETTINGS, torch.Generator(), iters=1, late=late)
+
+
+def test_ids_upsampled_on_the_device_are_those_of_the_host():
+    rng = np.random.default_rng(0)
+    small = rng.integers(0, 9, size=(17, 30))
+    for factor, shape in ((4, (70, 123)), (1, (17, 30)), (3, (51, 92))):
+        full = upsample_ids(small, factor, shape)
+        assert np.array_equal(upsample_ids_like(torch.from_numpy(small), factor, shape).numpy(), full)
+        # each small pixel's weight is the number of full-size pixels it became
+        w = block_weights(factor, small.shape, shape)
+        for k in range(9):
+            assert int(w[small == k].sum()) == int((full == k).sum())
 
 
 def test_consistency_iterations_put_a_mislabelled_view_right():

@@ -113,6 +113,40 @@ def test_resume_restores_the_front_end_and_gives_the_same_result(small_scene, se
     assert resumed.metrics["semantic_miou"] == pytest.approx(semantic_run.metrics["semantic_miou"])
 
 
+OVERLAPPED = ("semantics.pipeline=overlapped", "semantics.overlap_iters=4")
+
+
+@pytest.fixture(scope="module")
+def overlapped_run(small_scene, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("overlapped") / "run"
+    return run_slam(semantic_config(small_scene, *OVERLAPPED), out, progress=False)
+
+
+def test_overlapped_pipeline_keeps_the_geometry_and_the_semantics(overlapped_run, semantic_run):
+    """Frames labelled during their mapping iterations (the GPU's default) instead of before: with
+    geometry_grad off the semantic terms never move the geometry, so poses and centres are those of
+    the serial run; the map's instances nearly as good (measured 0.750 against 0.768 here, where a
+    frame's 12 iterations are few; the demo scene: docs/semantics.md)."""
+    np.testing.assert_allclose(overlapped_run.est_c2w, semantic_run.est_c2w, atol=1e-6)
+    torch.testing.assert_close(overlapped_run.gmap.means, semantic_run.gmap.means)
+    m, ref = overlapped_run.metrics, semantic_run.metrics
+    assert m["semantic_miou"] >= ref["semantic_miou"] - 0.05, (m["semantic_miou"], ref["semantic_miou"])
+    assert m["semantic_consistency"] >= 0.9, m
+    assert m["semantic_agreement"] > 0.95, m
+    assert len(list((overlapped_run.out_dir / "semantics").glob("instance*.png"))) == FRAMES
+    assert float((overlapped_run.gmap.instance_ids >= 0).float().mean()) > 0.95
+
+
+def test_overlapped_pipeline_labelled_before_the_first_iteration_is_the_serial_one(small_scene, semantic_run, tmp_path):  # noqa: F811
+    """overlap_iters 0: the frame is labelled before its first mapping iteration, and the new
+    Gaussians, made with zero channels, take their pixel's code from label_unlabelled: exactly the
+    serial pipeline's map."""
+    run = run_slam(semantic_config(small_scene, "semantics.pipeline=overlapped", "semantics.overlap_iters=0"),
+                   tmp_path / "run", progress=False)
+    torch.testing.assert_close(run.gmap.features, semantic_run.gmap.features, rtol=0, atol=0)
+    assert run.metrics["semantic_miou"] == semantic_run.metrics["semantic_miou"]
+
+
 def test_old_checkpoint_format_is_refused_clearly(small_scene, tmp_path):  # noqa: F811
     out = tmp_path / "old"
     out.mkdir()

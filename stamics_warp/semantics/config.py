@@ -176,6 +176,14 @@ class NamingConfig:
             raise ValueError(f"semantics.naming.samples must be >= 1, got {self.samples}")
 
 
+class SemanticPipeline(str, Enum):
+    """Where the front end's host work sits in the SLAM loop's frame."""
+
+    AUTO = "auto"  # overlapped on a GPU, serial on the CPU
+    SERIAL = "serial"  # label the frame before densifying and mapping it
+    OVERLAPPED = "overlapped"  # label it while the GPU runs the frame's first mapping iterations
+
+
 @dataclass
 class SemanticsConfig:
     """The semantic front end, and the semantics the SLAM map carries (docs/semantics.md).
@@ -217,6 +225,19 @@ class SemanticsConfig:
         frontend_width: inside the SLAM loop the front end sees each frame downsampled by an
             integer factor to about this width (the RGB-D segmenter works at about 320 px across
             anyway); its labels are scaled back up to the frame's size.
+        pipeline: where the front end's host work (features, the instance tracker, the graph)
+            runs in a frame (SemanticPipeline). ``serial``: after tracking, before densification
+            and mapping; new Gaussians start with their pixel's code. ``overlapped``: the map's
+            render at the tracked pose and the pose go to the host by non-blocking copies, the
+            frame is densified with zero channels and its mapping iterations start; at
+            iteration ``overlap_iters`` the host labels the frame (while the GPU runs the queued
+            iterations), the Gaussians still without an instance take their pixel's code
+            (label_unlabelled) and the frame's target joins the remaining iterations. ``auto``:
+            overlapped on a GPU, serial on the CPU (where nothing runs beside the host).
+            Frames without mapping, the first frame and runs with ``tracking_weight`` > 0 are
+            always serial.
+        overlap_iters: the mapping iteration at which an overlapped frame is labelled (capped
+            at the frame's iterations).
 
     Front-end attributes:
         segmenter: which segmenter makes the masks.
@@ -268,6 +289,8 @@ class SemanticsConfig:
     decode_min_dot: float = 0.5
     consistency: bool = True
     frontend_width: int = 320
+    pipeline: SemanticPipeline = SemanticPipeline.AUTO
+    overlap_iters: int = 16
     segmenter: SegmenterKind = SegmenterKind.RGBD
     encoder: EncoderKind = EncoderKind.HANDCRAFTED
     tau: float = 0.8
@@ -303,6 +326,7 @@ class SemanticsConfig:
         self.segmenter = SegmenterKind(self.segmenter)
         self.encoder = EncoderKind(self.encoder)
         self.edge_mode = EdgeMode(self.edge_mode)
+        self.pipeline = SemanticPipeline(self.pipeline)
         if isinstance(self.rgbd, dict):
             self.rgbd = _from_dict(RGBDSegmenterConfig, self.rgbd, "semantics.rgbd")
         if isinstance(self.handcrafted, dict):
@@ -330,6 +354,8 @@ class SemanticsConfig:
             raise ValueError(f"semantics.consistency_iters must be >= 0, got {self.consistency_iters}")
         if self.frontend_width < 8:
             raise ValueError(f"semantics.frontend_width must be >= 8, got {self.frontend_width}")
+        if self.overlap_iters < 0:
+            raise ValueError(f"semantics.overlap_iters must be >= 0, got {self.overlap_iters}")
         if self.mapping_every < 1:
             raise ValueError(f"semantics.mapping_every must be >= 1, got {self.mapping_every}")
         for name in ("silhouette_threshold", "map_overlap"):
@@ -357,6 +383,12 @@ class SemanticsConfig:
         import torch  # lazy: configs are read where torch is not needed
 
         return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def overlapped_on(self, run_device) -> bool:
+        """Whether frames are labelled during their mapping iterations (``pipeline``) on ``run_device``."""
+        if self.pipeline is SemanticPipeline.AUTO:
+            return str(run_device).startswith("cuda")
+        return self.pipeline is SemanticPipeline.OVERLAPPED
 
     @property
     def match_tau(self) -> float:

@@ -67,6 +67,26 @@ class SemanticTarget:
     updated: bool = False
 
 
+@dataclass
+class PendingObservation:
+    """A frame handed to the front end whose labels are still to be made (``MapSemantics.begin``).
+
+    Attributes:
+        frame: the frame; small / factor: what the front end sees of it (``working_frame``).
+        w2c: [4, 4] its tracked world-to-camera, on the host (filled by a non-blocking copy on CUDA).
+        prior: [h, w] int64 the ids the map shows at the front end's resolution, on the host
+            (likewise), or None.
+        ready: CUDA event after which ``w2c`` and ``prior`` are filled (None on the CPU).
+    """
+
+    frame: Frame
+    small: Frame
+    factor: int
+    w2c: torch.Tensor
+    prior: torch.Tensor | None
+    ready: "torch.cuda.Event | None" = None
+
+
 class NameSource(str, Enum):
     """Where an instance's class name comes from."""
 
@@ -152,6 +172,32 @@ def upsample_ids(ids: np.ndarray, factor: int, shape: tuple[int, int]) -> np.nda
     return np.pad(full, ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1])), mode="edge")
 
 
+def upsample_ids_like(ids: torch.Tensor, factor: int, shape: tuple[int, int]) -> torch.Tensor:
+    """:func:`upsample_ids` for a tensor, on its device: the same pixels (each block repeated,
+    rows and columns past the last whole block copying their neighbours)."""
+    if factor == 1 and tuple(ids.shape) == tuple(shape):
+        return ids
+    h, w = ids.shape
+    rows = torch.div(torch.arange(shape[0], device=ids.device), factor, rounding_mode="floor").clamp_max(h - 1)
+    cols = torch.div(torch.arange(shape[1], device=ids.device), factor, rounding_mode="floor").clamp_max(w - 1)
+    return ids[rows[:, None], cols[None, :]]
+
+
+def write_target(path: Path, small_ids: np.ndarray, factor: int, shape: tuple[int, int]) -> None:
+    """Write a frame's final target (uint16 PNG at the frame's size) from the front end's ids."""
+    write_image(path, upsample_ids(small_ids, factor, shape).astype(np.uint16))
+
+
+def block_weights(factor: int, small_shape: tuple[int, int], shape: tuple[int, int]) -> np.ndarray:
+    """[h, w] how many full-size pixels each pixel of a downsampled id image stands for
+    (:func:`upsample_ids`): factor^2, more along the last row and column."""
+    rows = np.full(small_shape[0], factor, np.int64)
+    cols = np.full(small_shape[1], factor, np.int64)
+    rows[-1] += shape[0] - factor * small_shape[0]
+    cols[-1] += shape[1] - factor * small_shape[1]
+    return rows[:, None] * cols[None, :]
+
+
 def read_targets(out_dir: str | Path, frames: list[int]) -> dict[int, np.ndarray]:
     """The final targets a run wrote (``<out>/semantics``), merges applied.
 
@@ -235,6 +281,12 @@ class MapSemantics:
         self._shape: tuple[int, int] | None = None  # the frames' full size
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="segment") if background else None
         self._segmenting: tuple[int, Future] | None = None
+        self._working: tuple[int, Frame, int] | None = None  # (index, small frame, factor) of the prefetched frame
+        self._small: dict[int, np.ndarray] = {}  # per-frame labels of the open window at the front end's size
+        # targets' PNGs are encoded and written beside the loop (cv2 leaves the GIL); waited for
+        # before a checkpoint and at the end
+        self._writer = ThreadPoolExecutor(1, thread_name_prefix="write-targets")
+        self._writes: list[Future] = []
         self.folder = Path(out_dir) / TARGETS_DIR if out_dir is not None else None
         if self.folder is not None:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -263,8 +315,15 @@ class MapSemantics:
     def prefetch(self, frame: Frame) -> None:
         """Start segmenting ``frame`` in the worker thread (with ``background``; else nothing)."""
         if self._worker is not None:
-            small, _ = working_frame(frame, self.cfg.frontend_width)
+            small, _ = self._working_frame(frame)
             self._segmenting = (frame.index, self._worker.submit(self._segment, small))
+
+    def _working_frame(self, frame: Frame) -> tuple[Frame, int]:
+        if self._working is not None and self._working[0] == frame.index:
+            return self._working[1], self._working[2]
+        small, s = working_frame(frame, self.cfg.frontend_width)
+        self._working = (frame.index, small, s)
+        return small, s
 
     def _segment(self, small: Frame) -> tuple[torch.Tensor | None, ValueError | None]:
         # No warnings.catch_warnings here: it swaps process-wide state and is unsafe off the main
@@ -273,6 +332,43 @@ class MapSemantics:
             return self.frontend.segment(small), None
         except ValueError as exc:
             return None, exc
+
+    def begin(self, frame: Frame, w2c: torch.Tensor, observed=None, depth: torch.Tensor | None = None) -> PendingObservation:
+        """Hand a tracked frame to the front end without waiting for the GPU.
+
+        The map's ids at the front end's resolution (the association's prior) and the pose are
+        copied to the host by non-blocking copies; :meth:`finish` labels the frame once they
+        have arrived, so the GPU may run other work queued in between (the frame's mapping).
+        Args:
+            frame: the frame; w2c: [4, 4] its tracked pose.
+            observed: the map rendered at ``w2c`` (RenderOutput), or None (the first frame).
+            depth: [H, W] the frame's observed depth (with ``observed``).
+        """
+        small, s = self._working_frame(frame)
+        prior = None
+        with torch.no_grad():
+            if observed is not None and depth is not None and self.cfg.map_association:
+                h, w = small.depth.shape
+                sub = (slice(0, h * s, s), slice(0, w * s, s))  # the pixels working_frame keeps
+                prior = self.rendered_ids(observed.features[sub], observed.silhouette[sub], observed.depth[sub],
+                                          depth[sub])
+            w2c = w2c.detach()
+            ready = None
+            if w2c.is_cuda:
+                w2c = w2c.to("cpu", non_blocking=True)  # into pinned memory
+                prior = prior.to("cpu", non_blocking=True) if prior is not None else None
+                ready = torch.cuda.Event()
+                ready.record()
+        return PendingObservation(frame, small, s, w2c, prior, ready)
+
+    def finish(self, pending: PendingObservation) -> SemanticTarget | None:
+        """Label a frame handed over by :meth:`begin` (waits for its copies, not for later GPU work).
+        Returns what :meth:`observe` returns."""
+        if pending.ready is not None:
+            pending.ready.synchronize()
+        c2w = np.linalg.inv(pending.w2c.numpy().astype(np.float64))
+        prior = pending.prior.numpy() if pending.prior is not None else None
+        return self._observe(pending.frame, pending.small, pending.factor, c2w, prior)
 
     def observe(self, frame: Frame, c2w: np.ndarray, map_ids: torch.Tensor | None = None) -> SemanticTarget | None:
         """Label one frame (per-frame labels) and take in every window the graph closed.
@@ -284,12 +380,16 @@ class MapSemantics:
         Returns:
             The frame's target, or None when the frame was skipped for semantics (warned).
         """
-        full_shape = frame.depth.shape
-        self._shape = full_shape
-        small, s = working_frame(frame, self.cfg.frontend_width)
+        small, s = self._working_frame(frame)
         prior = None
         if map_ids is not None and self.cfg.map_association:
-            prior = map_ids.cpu().numpy()[: small.depth.shape[0] * s: s, : small.depth.shape[1] * s: s]
+            ids = map_ids.cpu().numpy() if isinstance(map_ids, torch.Tensor) else np.asarray(map_ids)
+            prior = ids[: small.depth.shape[0] * s: s, : small.depth.shape[1] * s: s]
+        return self._observe(frame, small, s, c2w, prior)
+
+    def _observe(self, frame: Frame, small: Frame, s: int, c2w: np.ndarray, prior: np.ndarray | None) -> SemanticTarget | None:
+        full_shape = frame.depth.shape
+        self._shape = full_shape
         masks = None
         try:
             if self._segmenting is not None and self._segmenting[0] == frame.index:
@@ -297,27 +397,44 @@ class MapSemantics:
                 self._segmenting = None
                 if error is not None:
                     raise error
-            sem = self.frontend.process(small, c2w=c2w, map_ids=prior, masks=masks)
+            sem = self.frontend.process(small, c2w=c2w, map_ids=prior if self.cfg.map_association else None, masks=masks)
         except ValueError as exc:
-            warnings.warn(f"frame {frame.index}: skipped for semantics ({exc})", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"frame {frame.index}: skipped for semantics ({exc})", RuntimeWarning, stacklevel=3)
             self.skipped.append(frame.index)
             target = None
         else:
             self.codes.add(sem.labels.tolist())
             if self.namer is not None and sem.class_probs is not None:
                 self.namer.add_views(frame.index, sem.masks, sem.class_probs)
-            ids = upsample_ids(sem.instance_map, s, full_shape)
-            target = SemanticTarget(torch.from_numpy(ids).to(self.device).long(), updated=False)
+            target = SemanticTarget(self._on_device(sem.instance_map, s, full_shape), updated=False)
             self.targets[frame.index] = target
+            self._small[frame.index] = np.array(sem.instance_map, dtype=np.int64)  # a copy: merges rename it in place
             self.open_window.append(frame.index)
             if frame.instance_ids is not None:
                 self._gt[frame.index] = frame.instance_ids
         self._take(self.frontend.pop_updated(), self.frontend.pop_merges())
         return target
 
+    def _on_device(self, small_ids: np.ndarray, factor: int, shape: tuple[int, int]) -> torch.Tensor:
+        """[H, W] int64 ids on the map's device from the front end's [h, w] ones: copied small
+        (non-blocking from pinned memory on CUDA) and upsampled there."""
+        ids = torch.from_numpy(np.ascontiguousarray(small_ids, dtype=np.int64))
+        if self.device.type == "cuda":
+            ids = ids.pin_memory().to(self.device, non_blocking=True)
+        else:
+            ids = ids.to(self.device)
+        return upsample_ids_like(ids, factor, shape)
+
     def flush(self) -> None:
         """Close the last (partial) window."""
         self._take(self.frontend.flush(), self.frontend.pop_merges())
+        self.wait_writes()
+
+    def wait_writes(self) -> None:
+        """Wait until every target PNG handed to the writer is on disk (raises its error, if any)."""
+        writes, self._writes = self._writes, []
+        for f in writes:
+            f.result()
 
     def _take(self, updated, merges: dict[int, int]) -> None:
         for src, dst in merges.items():
@@ -329,18 +446,25 @@ class MapSemantics:
             self.codes.add([dst])
             self.codes.retire(src)
             for t in self.targets.values():
-                t.ids[t.ids == src] = dst
+                t.ids.masked_fill_(t.ids == src, dst)  # no host sync (a boolean index would wait for the GPU)
+            for a in self._small.values():
+                a[a == src] = dst
         for sem in updated:
             i = sem.frame_index
             self.codes.add(sem.labels.tolist())
-            final = upsample_ids(sem.instance_map, self._factor(sem.instance_map.shape), self._shape)
-            ids = torch.from_numpy(final).to(self.device).long()
+            factor = self._factor(sem.instance_map.shape)
+            new_small = np.asarray(sem.instance_map, dtype=np.int64)
+            before = self._small.pop(i, None)
             changed = False
             if i in self.targets:
-                before = self.targets[i].ids
-                labelled = int(((before > 0) | (ids > 0)).sum())
-                changed = int((before != ids).sum()) > CHANGED_SHARE * max(labelled, 1)
-                self.targets[i].ids = ids
+                if before is not None and before.shape == new_small.shape:
+                    # full-size pixel counts from the front end's labels (no GPU read)
+                    weights = block_weights(factor, new_small.shape, self._shape)
+                    labelled = int(weights[(before > 0) | (new_small > 0)].sum())
+                    changed = int(weights[before != new_small].sum()) > CHANGED_SHARE * max(labelled, 1)
+                else:
+                    changed = True
+                self.targets[i].ids = self._on_device(new_small, factor, self._shape)
                 self.targets[i].updated = True
             if i in self.open_window:
                 self.open_window.remove(i)
@@ -348,10 +472,12 @@ class MapSemantics:
                 if changed:
                     self.changed.append(i)
             if self.folder is not None:
-                write_image(self.folder / f"instance{i:06d}.png", final.astype(np.uint16))
+                self._writes = [f for f in self._writes if not f.done() or f.exception() is not None]
+                self._writes.append(self._writer.submit(write_target, self.folder / f"instance{i:06d}.png", new_small.copy(),
+                                                        factor, self._shape))
             gt = self._gt.pop(i, None)
             if gt is not None:
-                self._vote(final, gt)
+                self._vote(upsample_ids(new_small, factor, self._shape), gt)
             if self.namer is not None:
                 self.namer.resolve(i, sem.instance_map)
         if merges and self.folder is not None:
@@ -387,7 +513,7 @@ class MapSemantics:
         return self.codes.encode(target.ids)
 
     def label_unlabelled(self, features: torch.Tensor, means: torch.Tensor, w2c: torch.Tensor, intrinsics,
-                         target: SemanticTarget, depth: torch.Tensor) -> tuple[torch.Tensor, int]:
+                         target: SemanticTarget, depth: torch.Tensor) -> torch.Tensor:
         """Give Gaussians that carry no instance yet the code of the target pixel they sit on.
 
         A Gaussian made where no mask covered its pixel starts with zero channels; when a later
@@ -395,15 +521,15 @@ class MapSemantics:
         Gaussian takes its pixel's), instead of waiting for the semantic loss to grow it from
         zero. Only Gaussians whose centre projects inside the frame onto a pixel with a target and
         whose depth agrees with the observed one within 5% (visible there, not hidden behind)
-        are touched; labelled Gaussians are left to the losses.
+        are touched; labelled Gaussians are left to the losses. No host synchronisation.
         Args:
             features: [N, C]; means: [N, 3]; w2c: [4, 4]; intrinsics: the frame's camera;
-            target: the frame's target; depth: [H, W] observed depth.
+            target: the frame's target (its ids have codes); depth: [H, W] observed depth.
         Returns:
-            (features [N, C], number of Gaussians labelled).
+            [N, C] features (a new tensor).
         """
         if features.shape[0] == 0:
-            return features, 0
+            return features
         K = intrinsics
         with torch.no_grad():
             unlabelled = self.codes.decode(features.detach()) == 0
@@ -416,18 +542,15 @@ class MapSemantics:
             d_obs = depth[vc, uc]
             ids = target.ids[vc, uc]
             take = inside & (ids > 0) & (d_obs > 0) & ((z - d_obs).abs() <= PRIOR_DEPTH_TOLERANCE * d_obs)
-            count = int(take.sum())
-            if count == 0:
-                return features, 0
-            out = features.detach().clone()
-            out[take] = self.codes.encode(ids[take])
-        return out, count
+            lut, table = self.codes.lookup(features.device)
+            codes = table[lut[ids.clamp(0, lut.numel() - 1)]]  # [N, C]
+            return torch.where(take[:, None], codes, features.detach())
 
     def recode_merged(self, features: torch.Tensor, merges: dict[int, int]) -> torch.Tensor:
         """Gaussians' channels with every merged id's code moved to the id it merged into.
 
         A Gaussian decoding to ``src`` has its projection on src's code moved onto dst's code:
-        f + <f, e_src> (e_dst - e_src); the others are left alone.
+        f + <f, e_src> (e_dst - e_src); the others are left alone. No host synchronisation.
         Args:
             features: [N, C].
         Returns:
@@ -438,13 +561,10 @@ class MapSemantics:
         out = features.detach().clone()
         ids_before = self.codes.decode(out, revive=frozenset(merges))  # against the codes as they were
         for src, dst in merges.items():
-            sel = ids_before == src
-            if not bool(sel.any()):
-                continue
             a = self.codes.code(src).to(out.device)
             b = self.codes.code(resolve_alias(dst, self.aliases)).to(out.device)
-            proj = out[sel] @ a
-            out[sel] = out[sel] + proj[:, None] * (b - a)[None]
+            moved = out + (out @ a)[:, None] * (b - a)[None]
+            out = torch.where((ids_before == src)[:, None], moved, out)
         return out
 
     def instance_classes(self) -> dict[int, InstanceClass]:
@@ -554,6 +674,7 @@ class MapSemantics:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         """Tensors, numbers, strings and lists only (checkpoints load with weights_only=True)."""
+        self.wait_writes()  # a checkpoint never gets ahead of the targets on disk
         return {
             "frontend": self.frontend.state_dict(),
             "codes": self.codes.state_dict(),
@@ -586,5 +707,12 @@ class MapSemantics:
         self._votes = {(int(p), int(g)): int(n) for p, g, n in state["votes"].tolist()}
         self._gt = {int(d["frame"]): decode_id_image(d["ids"], source) for d in state["gt_pending"]}
         self._shape = tuple(state["shape"]) if state["shape"] is not None else None
+        self._small = {}
+        if self._shape is not None:  # the open window's per-frame labels at the front end's size
+            s = max(1, int(round(self._shape[1] / max(int(self.cfg.frontend_width), 1))))
+            h, w = self._shape[0] // s, self._shape[1] // s
+            for i in self.open_window:
+                if i in self.targets:
+                    self._small[i] = self.targets[i].ids[: h * s: s, : w * s: s].cpu().numpy().astype(np.int64)
         if self.namer is not None and state.get("namer") is not None:
             self.namer.load_state_dict(state["namer"])
