@@ -123,6 +123,10 @@ class SemanticLoss:
         consistency_weight: added on frames whose target is S_updated (L_sc, the paper's 2).
         silhouette_threshold: pixels covered less carry no semantic loss.
         every: the semantic term enters every this-many-th iteration (the others skip the channels).
+        stride: 1: the semantic term joins the iteration's colour and depth loss at the frame's
+            resolution. s > 1: it is a pass of its own after that iteration's, at every s-th pixel
+            of the frame (the front end's resolution, where the labels are made), stepping the
+            channels alone (SemanticsConfig.resolution).
     """
 
     codes: InstanceCodes
@@ -130,6 +134,7 @@ class SemanticLoss:
     consistency_weight: float = 2.0
     silhouette_threshold: float = 0.99
     every: int = 1
+    stride: int = 1
 
     def frame_weight(self, kf: Keyframe) -> float:
         if kf.target is None:
@@ -248,8 +253,15 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
            "colors": cfg.lr_colors, "features": cfg.lr_features}
     cuda = gmap.means.is_cuda
     trained = ["features"] if features_only else PARAM_NAMES
+    # the semantic term on a pass of its own at every s-th pixel (SemanticLoss.stride): its own
+    # optimiser over the channels, its own render buffers
+    strided = semantics is not None and semantics.stride > 1 and not in_order and not features_only
+    if strided:
+        trained = [n for n in trained if n != "features"]
     opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()], eps=1e-15,
                            fused=cuda, capturable=cuda)
+    feature_opt = (torch.optim.Adam([params["features"]], lr=lrs["features"], eps=1e-15, fused=cuda, capturable=cuda)
+                   if strided and params["features"].numel() else None)
     # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
     # the iteration replays as one CUDA graph on CUDA (StepGraph) whichever frame it maps.
     frame_rgb = frames[-1].rgb.clone()  # [H, W, 3]
@@ -268,6 +280,25 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
 
         frame_ids = target_ids(frames[-1]).clone()  # [H, W] int64
         frame_weight = torch.tensor(semantics.frame_weight(frames[-1]), device=device)  # 0-dim
+        if strided:
+            stride = semantics.stride
+            H, W = frame_ids.shape
+            strided_K = Intrinsics(intrinsics.fx / stride, intrinsics.fy / stride, intrinsics.cx / stride,
+                                   intrinsics.cy / stride, W // stride, H // stride)  # pixel (v, u) is (s v, s u)
+            pick = (slice(0, strided_K.height * stride, stride), slice(0, strided_K.width * stride, stride))
+            strided_budget = budget.companion("semantic") if budget is not None else None
+
+    def semantic_pass(first: bool):
+        # the channels alone: the geometry and colours enter detached
+        out = render(params["means"].detach(), params["log_radii"].detach(), params["opacity_logits"].detach(),
+                     params["colors"].detach(), params["features"], frame_w2c, strided_K,
+                     settings if first else unchecked, strided_budget)
+        ids = frame_ids[pick]
+        total, count = semantic_l1(out.features, out.silhouette, tables.table[tables.lut[ids]], ids > 0,
+                                   semantics.silhouette_threshold)
+        feature_opt.zero_grad(set_to_none=True)
+        (frame_weight * total / count.clamp_min(1.0)).backward()
+        feature_opt.step()
 
     def step(first: bool, semantic: bool):
         # inputs checked (a host sync) in the first, eager iteration only
@@ -286,7 +317,15 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
 
     replay = can_replay(settings, budget)
     plain = StepGraph(lambda first: step(first, False), device, enabled=replay)
-    with_semantics = StepGraph(lambda first: step(first, True), device, enabled=replay) if semantics is not None else None
+    def semantic_step(first: bool):
+        if not strided:
+            step(first, True)
+            return
+        step(first, False)
+        if feature_opt is not None:
+            semantic_pass(first)
+
+    with_semantics = StepGraph(semantic_step, device, enabled=replay) if semantics is not None else None
     loaded = len(frames) - 1
 
     def take_late() -> None:
@@ -296,7 +335,7 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
         with torch.no_grad():
             params["features"].copy_(late.apply(params["features"], params["means"], target))
         if tables.refresh():
-            with_semantics = StepGraph(lambda first: step(first, True), device, enabled=replay)
+            with_semantics = StepGraph(semantic_step, device, enabled=replay)
         if loaded == len(frames) - 1:
             frame_ids.copy_(target_ids(frames[-1]))
             frame_weight.fill_(semantics.frame_weight(frames[-1]))

@@ -230,19 +230,31 @@ class IntersectionBudget:
         self.buffers: dict[str, wp.array] | None = {} if reuse_buffers else None
         self._peak: wp.array | None = None  # [1] int32, largest count since begin()
         self._calibrating = True
+        self._companions: dict[str, IntersectionBudget] = {}
+
+    def companion(self, name: str) -> "IntersectionBudget":
+        """A budget of its own (capacity, buffers) for a second kind of render in the same series
+        (another resolution), begun and checked with this one: ``end()`` fails when either
+        overflowed, so the series reruns with both grown."""
+        if name not in self._companions:
+            self._companions[name] = IntersectionBudget(self.headroom, reuse_buffers=self.buffers is not None)
+        return self._companions[name]
 
     def begin(self) -> None:
         self._calibrating = True
         if self._peak is not None:
             self._peak.zero_()
+        for c in self._companions.values():
+            c.begin()
 
     def end(self) -> bool:
         """True when every render since ``begin()`` fitted; else grow ``capacity`` (one sync)."""
+        fitted = all([c.end() for c in self._companions.values()])  # every one grows, not just the first
         if self._peak is None:
-            return True
+            return fitted
         peak = int(self._peak.numpy()[0])
         if peak <= self.capacity:
-            return True
+            return fitted
         self.capacity = math.ceil(self.headroom * peak)
         return False
 

@@ -30,6 +30,7 @@ from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
 from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, check_run_folder
 from stamics_warp.semantics.codes import InstanceCodes
+from stamics_warp.semantics.config import SemanticResolution
 from stamics_warp.semantics.map_semantics import MapSemantics, SemanticTarget
 from stamics_warp.tracking import SemanticTrackingTarget, constant_velocity, refine_with_semantics, track_frame
 
@@ -312,8 +313,9 @@ def run_slam(
         if semantics is None:
             return None
         sc = cfg.semantics
+        stride = sc.frontend_factor(K.width) if sc.resolution is SemanticResolution.FRONTEND else 1
         return SemanticLoss(semantics.codes, sc.map_weight, sc.consistency_weight if sc.consistency else 0.0,
-                            sc.silhouette_threshold, sc.mapping_every)
+                            sc.silhouette_threshold, sc.mapping_every, stride)
 
     def held_frame(i: int) -> Keyframe:
         """A processed frame rebuilt from the dataset (resuming)."""

@@ -82,6 +82,33 @@ def test_mapping_fits_the_targets_codes():
     assert float((ids[seen] == halves()[seen]).float().mean()) > 0.97
 
 
+def test_semantic_pass_at_the_front_ends_resolution_fits_the_codes_and_leaves_the_geometry():
+    """SemanticLoss.stride 2: the semantic term on a channels-only pass at every 2nd pixel. The
+    map's decoded render matches the targets at the full resolution, and the geometry and colours
+    are exactly those of mapping without semantics (the pass sees them detached)."""
+    codes = InstanceCodes(C)
+    codes.add([1, 2])
+    views = [torch.eye(4), small_motion(0.05, 0.02)]
+    frames = []
+    for w in views:
+        rgb, depth = observe(wall_map(), w)
+        frames.append(Keyframe(len(frames), w, rgb, depth, SemanticTarget(halves(), updated=True)))
+    cfg = MappingConfig(iters=60, lr_features=0.05)
+    maps = {}
+    for name, sem in (("none", None), ("strided", SemanticLoss(codes, stride=2))):
+        gmap = semantic_wall(codes, torch.ones(K.height, K.width, dtype=torch.int64))
+        gmap.features = torch.zeros_like(gmap.features)
+        map_frames(gmap, frames, K, cfg, SETTINGS, torch.Generator().manual_seed(0), semantics=sem)
+        maps[name] = gmap
+    for n in ("means", "log_radii", "opacity_logits", "colors"):
+        torch.testing.assert_close(getattr(maps["strided"], n), getattr(maps["none"], n), rtol=0, atol=0, msg=n)
+    ids = decoded_render(maps["strided"], codes, torch.eye(4))
+    seen = ids > 0
+    assert float(seen.float().mean()) > 0.9
+    # 0.958 measured: a 2-pixel seam along the boundary, which the pass sees at half the resolution
+    assert float((ids[seen] == halves()[seen]).float().mean()) > 0.95
+
+
 def test_a_late_target_joins_the_iterations_once_it_is_made():
     """The overlapped pipeline: the current frame's target is made at iteration 10 of 60 (a new
     instance id among them, so the code tables grow mid-run); before that the frame maps without

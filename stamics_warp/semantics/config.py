@@ -184,6 +184,13 @@ class SemanticPipeline(str, Enum):
     OVERLAPPED = "overlapped"  # label it while the GPU runs the frame's first mapping iterations
 
 
+class SemanticResolution(str, Enum):
+    """Where mapping's semantic term is evaluated."""
+
+    FRAME = "frame"  # in the colour and depth iteration, at the frame's resolution (the paper's form)
+    FRONTEND = "frontend"  # a channels-only pass at the front end's resolution (where the labels are made)
+
+
 @dataclass
 class SemanticsConfig:
     """The semantic front end, and the semantics the SLAM map carries (docs/semantics.md).
@@ -238,6 +245,13 @@ class SemanticsConfig:
             always serial.
         overlap_iters: the mapping iteration at which an overlapped frame is labelled (capped
             at the frame's iterations).
+        resolution: where the semantic term of mapping is evaluated (SemanticResolution).
+            ``frame``: it joins every ``mapping_every``-th iteration's colour and depth loss, the
+            iteration rendering 3 + C channels at the frame's size. ``frontend``: that iteration
+            renders colour and depth only, and a pass of its own renders the channels at every
+            s-th pixel (s the front end's downsampling factor, so the labels' own resolution;
+            1200x680 -> 300x170 on Replica) and steps the channels alone. The same as ``frame``
+            where s is 1. The consistency iterations keep the frame's resolution.
 
     Front-end attributes:
         segmenter: which segmenter makes the masks.
@@ -291,6 +305,7 @@ class SemanticsConfig:
     frontend_width: int = 320
     pipeline: SemanticPipeline = SemanticPipeline.AUTO
     overlap_iters: int = 16
+    resolution: SemanticResolution = SemanticResolution.FRAME
     segmenter: SegmenterKind = SegmenterKind.RGBD
     encoder: EncoderKind = EncoderKind.HANDCRAFTED
     tau: float = 0.8
@@ -327,6 +342,7 @@ class SemanticsConfig:
         self.encoder = EncoderKind(self.encoder)
         self.edge_mode = EdgeMode(self.edge_mode)
         self.pipeline = SemanticPipeline(self.pipeline)
+        self.resolution = SemanticResolution(self.resolution)
         if isinstance(self.rgbd, dict):
             self.rgbd = _from_dict(RGBDSegmenterConfig, self.rgbd, "semantics.rgbd")
         if isinstance(self.handcrafted, dict):
@@ -383,6 +399,10 @@ class SemanticsConfig:
         import torch  # lazy: configs are read where torch is not needed
 
         return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def frontend_factor(self, width: int) -> int:
+        """The integer factor a frame ``width`` px across is downsampled by for the front end."""
+        return max(1, int(round(width / max(int(self.frontend_width), 1))))
 
     def overlapped_on(self, run_device) -> bool:
         """Whether frames are labelled during their mapping iterations (``pipeline``) on ``run_device``."""

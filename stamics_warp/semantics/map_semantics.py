@@ -151,7 +151,7 @@ def working_frame(frame: Frame, width: int) -> tuple[Frame, int]:
     across (colour by area, depth and ground-truth instances by taking each block's first
     pixel, as the RGB-D segmenter does itself). Returns (frame, factor)."""
     H, W = frame.depth.shape
-    s = max(1, int(round(W / max(int(width), 1))))
+    s = max(1, int(round(W / max(int(width), 1))))  # SemanticsConfig.frontend_factor
     if s == 1:
         return frame, 1
     h, w = H // s, W // s
@@ -709,7 +709,7 @@ class MapSemantics:
         self._shape = tuple(state["shape"]) if state["shape"] is not None else None
         self._small = {}
         if self._shape is not None:  # the open window's per-frame labels at the front end's size
-            s = max(1, int(round(self._shape[1] / max(int(self.cfg.frontend_width), 1))))
+            s = self.cfg.frontend_factor(self._shape[1])
             h, w = self._shape[0] // s, self._shape[1] // s
             for i in self.open_window:
                 if i in self.targets:
