@@ -240,7 +240,8 @@ class SemanticsConfig:
             iteration ``overlap_iters`` the host labels the frame (while the GPU runs the queued
             iterations), the Gaussians still without an instance take their pixel's code
             (label_unlabelled) and the frame's target joins the remaining iterations. ``auto``:
-            overlapped on a GPU, serial on the CPU (where nothing runs beside the host).
+            overlapped on a GPU, serial on the CPU (where nothing runs beside the host); it
+            becomes the default once measured on the GPU machine (tested on the CPU only so far).
             Frames without mapping, the first frame and runs with ``tracking_weight`` > 0 are
             always serial.
         overlap_iters: the mapping iteration at which an overlapped frame is labelled (capped
@@ -303,7 +304,7 @@ class SemanticsConfig:
     decode_min_dot: float = 0.5
     consistency: bool = True
     frontend_width: int = 320
-    pipeline: SemanticPipeline = SemanticPipeline.AUTO
+    pipeline: SemanticPipeline = SemanticPipeline.SERIAL
     overlap_iters: int = 16
     resolution: SemanticResolution = SemanticResolution.FRAME
     segmenter: SegmenterKind = SegmenterKind.RGBD
