@@ -454,6 +454,30 @@ def test_budget_overflow_is_detected_and_grown(device):
     assert torch.equal(redone.silhouette, exact.silhouette) and torch.equal(redone.color, exact.color)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_companion_budgets_overflow_fails_its_parent(device):
+    """A second render size in one series (mapping's semantic pass at the front end's resolution)
+    has a budget of its own; the parent's end() reports its overflow, and both are begun together."""
+    scene = {k: v.to(device) for k, v in random_scene(12, n=200).items()}
+    few = {k: v[:10] for k, v in scene.items()}
+    w2c = torch.eye(4, device=device)
+    half = K.scaled(K.width // 2, K.height // 2)
+    parent = IntersectionBudget(reuse_buffers=True)
+    child = parent.companion("semantic")
+    assert parent.companion("semantic") is child and child.buffers is not None and child.buffers is not parent.buffers
+    parent.begin()
+    render(**scene, w2c=w2c, intrinsics=K, budget=parent)  # the parent fits (it calibrates on all 200)
+    render(**few, w2c=w2c, intrinsics=half, budget=child)  # the child calibrates on 10...
+    small = child.capacity
+    render(**scene, w2c=w2c, intrinsics=half, budget=child)  # ...and then overflows
+    assert not parent.end()
+    assert child.capacity > small
+    parent.begin()  # begins the child too: it fits now
+    render(**scene, w2c=w2c, intrinsics=K, budget=parent)
+    render(**scene, w2c=w2c, intrinsics=half, budget=child)
+    assert parent.end()
+
+
 def test_budget_rejects_headroom_below_one():
     with pytest.raises(ValueError, match="headroom"):
         IntersectionBudget(headroom=0.5)
