@@ -21,7 +21,6 @@ from stamics_warp.semantics.map_semantics import (
     decode_id_image,
     encode_id_image,
     upsample_ids,
-    upsample_ids_like,
 )
 from stamics_warp.semantics.masks import mask_index_map, mask_overlaps
 from test_tracking import K, SETTINGS, observe, small_motion, wall_map
@@ -146,12 +145,14 @@ def test_a_late_target_joins_the_iterations_once_it_is_made():
         map_frames(gmap, [frame], K, cfg, SETTINGS, torch.Generator(), iters=1, late=late)
 
 
-def test_ids_upsampled_on_the_device_are_those_of_the_host():
+def test_ids_upsampled_to_the_frame_repeat_each_block():
     rng = np.random.default_rng(0)
     small = rng.integers(0, 9, size=(17, 30))
     for factor, shape in ((4, (70, 123)), (1, (17, 30)), (3, (51, 92))):
-        full = upsample_ids(small, factor, shape)
-        assert np.array_equal(upsample_ids_like(torch.from_numpy(small), factor, shape).numpy(), full)
+        blocks = np.repeat(np.repeat(small, factor, axis=0), factor, axis=1)
+        full = np.pad(blocks, ((0, shape[0] - blocks.shape[0]), (0, shape[1] - blocks.shape[1])), mode="edge")
+        assert np.array_equal(upsample_ids(small, factor, shape), full)
+        assert np.array_equal(upsample_ids(torch.from_numpy(small), factor, shape).numpy(), full)  # tensors alike
         # each small pixel's weight is the number of full-size pixels it became
         w = block_weights(factor, small.shape, shape)
         for k in range(9):

@@ -163,23 +163,19 @@ def working_frame(frame: Frame, width: int) -> tuple[Frame, int]:
                  instance_classes=frame.instance_classes), s
 
 
-def upsample_ids(ids: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
+def upsample_ids(ids: np.ndarray | torch.Tensor, factor: int, shape: tuple[int, int]) -> np.ndarray | torch.Tensor:
     """[H, W] id image of a frame downsampled by ``factor`` (:func:`working_frame`) at full size
-    ``shape`` (each block repeated; rows and columns past the last whole block copy their neighbours)."""
-    if factor == 1 and ids.shape == tuple(shape):
-        return ids
-    full = np.repeat(np.repeat(ids, factor, axis=0), factor, axis=1)
-    return np.pad(full, ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1])), mode="edge")
-
-
-def upsample_ids_like(ids: torch.Tensor, factor: int, shape: tuple[int, int]) -> torch.Tensor:
-    """:func:`upsample_ids` for a tensor, on its device: the same pixels (each block repeated,
-    rows and columns past the last whole block copying their neighbours)."""
+    ``shape``: each block repeated, rows and columns past the last whole block copying their
+    neighbours. A numpy array or a tensor (on its device) in, the same kind out."""
     if factor == 1 and tuple(ids.shape) == tuple(shape):
         return ids
     h, w = ids.shape
-    rows = torch.div(torch.arange(shape[0], device=ids.device), factor, rounding_mode="floor").clamp_max(h - 1)
-    cols = torch.div(torch.arange(shape[1], device=ids.device), factor, rounding_mode="floor").clamp_max(w - 1)
+    if isinstance(ids, torch.Tensor):
+        rows = torch.div(torch.arange(shape[0], device=ids.device), factor, rounding_mode="floor").clamp_max(h - 1)
+        cols = torch.div(torch.arange(shape[1], device=ids.device), factor, rounding_mode="floor").clamp_max(w - 1)
+    else:
+        rows = np.minimum(np.arange(shape[0]) // factor, h - 1)
+        cols = np.minimum(np.arange(shape[1]) // factor, w - 1)
     return ids[rows[:, None], cols[None, :]]
 
 
@@ -423,7 +419,7 @@ class MapSemantics:
             ids = ids.pin_memory().to(self.device, non_blocking=True)
         else:
             ids = ids.to(self.device)
-        return upsample_ids_like(ids, factor, shape)
+        return upsample_ids(ids, factor, shape)
 
     def flush(self) -> None:
         """Close the last (partial) window."""
