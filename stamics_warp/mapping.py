@@ -24,6 +24,7 @@ from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_ssim, semantic_l1
 from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
+from stamics_warp.semantics.map_semantics import block_pixels
 
 
 def gaussians_from_pixels(
@@ -285,7 +286,7 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
             H, W = frame_ids.shape
             strided_K = Intrinsics(intrinsics.fx / stride, intrinsics.fy / stride, intrinsics.cx / stride,
                                    intrinsics.cy / stride, W // stride, H // stride)  # pixel (v, u) is (s v, s u)
-            pick = (slice(0, strided_K.height * stride, stride), slice(0, strided_K.width * stride, stride))
+            pick = block_pixels(strided_K.height, strided_K.width, stride)
             strided_budget = budget.companion("semantic") if budget is not None else None
 
     def semantic_pass(first: bool):

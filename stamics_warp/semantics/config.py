@@ -403,7 +403,7 @@ class SemanticsConfig:
 
     def frontend_factor(self, width: int) -> int:
         """The integer factor a frame ``width`` px across is downsampled by for the front end."""
-        return max(1, int(round(width / max(int(self.frontend_width), 1))))
+        return downsample_factor(width, self.frontend_width)
 
     def overlapped_on(self, run_device) -> bool:
         """Whether frames are labelled during their mapping iterations (``pipeline``) on ``run_device``."""
@@ -431,6 +431,11 @@ class SemanticsConfig:
             return value
 
         return plain(asdict(self))
+
+
+def downsample_factor(width: int, target_width: int) -> int:
+    """The integer factor that brings ``width`` px closest to ``target_width`` (at least 1)."""
+    return max(1, int(round(width / max(int(target_width), 1))))
 
 
 def _from_dict(cls, data: dict[str, Any] | None, where: str):

@@ -36,7 +36,7 @@ from stamics_warp.data.frame import Frame
 from stamics_warp.data.labels import SceneLabels
 from stamics_warp.run_folder import ALIASES_NAME, INSTANCES_NAME, TARGETS_DIR  # where a run keeps its targets
 from stamics_warp.semantics.codes import InstanceCodes
-from stamics_warp.semantics.config import SemanticsConfig
+from stamics_warp.semantics.config import SemanticsConfig, downsample_factor
 from stamics_warp.semantics.frontend import SemanticFrontEnd
 from stamics_warp.semantics.naming import InstanceName, InstanceNamer, build_classifier
 
@@ -146,16 +146,22 @@ def resolve_alias(i: int, aliases: dict[int, int]) -> int:
     return i
 
 
+def block_pixels(h: int, w: int, factor: int) -> tuple[slice, slice]:
+    """The index of the first pixel of each ``factor`` x ``factor`` block of an [h, w]-block image:
+    the pixels a frame keeps at the front end's size (:func:`working_frame`)."""
+    return slice(0, h * factor, factor), slice(0, w * factor, factor)
+
+
 def working_frame(frame: Frame, width: int) -> tuple[Frame, int]:
     """The frame the front end sees: downsampled by an integer factor to about ``width`` pixels
     across (colour by area, depth and ground-truth instances by taking each block's first
     pixel, as the RGB-D segmenter does itself). Returns (frame, factor)."""
     H, W = frame.depth.shape
-    s = max(1, int(round(W / max(int(width), 1))))  # SemanticsConfig.frontend_factor
+    s = downsample_factor(W, width)
     if s == 1:
         return frame, 1
     h, w = H // s, W // s
-    sub = (slice(0, h * s, s), slice(0, w * s, s))
+    sub = block_pixels(h, w, s)
     return Frame(index=frame.index, timestamp=frame.timestamp,
                  rgb=cv2.resize(frame.rgb, (w, h), interpolation=cv2.INTER_AREA),
                  depth=np.ascontiguousarray(frame.depth[sub]), intrinsics=frame.intrinsics.scaled(w, h), c2w=frame.c2w,
@@ -344,8 +350,7 @@ class MapSemantics:
         prior = None
         with torch.no_grad():
             if observed is not None and depth is not None and self.cfg.map_association:
-                h, w = small.depth.shape
-                sub = (slice(0, h * s, s), slice(0, w * s, s))  # the pixels working_frame keeps
+                sub = block_pixels(*small.depth.shape, s)
                 prior = self.rendered_ids(observed.features[sub], observed.silhouette[sub], observed.depth[sub],
                                           depth[sub])
             w2c = w2c.detach()
@@ -380,7 +385,7 @@ class MapSemantics:
         prior = None
         if map_ids is not None and self.cfg.map_association:
             ids = map_ids.cpu().numpy() if isinstance(map_ids, torch.Tensor) else np.asarray(map_ids)
-            prior = ids[: small.depth.shape[0] * s: s, : small.depth.shape[1] * s: s]
+            prior = ids[block_pixels(*small.depth.shape, s)]
         return self._observe(frame, small, s, c2w, prior)
 
     def _observe(self, frame: Frame, small: Frame, s: int, c2w: np.ndarray, prior: np.ndarray | None) -> SemanticTarget | None:
@@ -393,7 +398,7 @@ class MapSemantics:
                 self._segmenting = None
                 if error is not None:
                     raise error
-            sem = self.frontend.process(small, c2w=c2w, map_ids=prior if self.cfg.map_association else None, masks=masks)
+            sem = self.frontend.process(small, c2w=c2w, map_ids=prior, masks=masks)
         except ValueError as exc:
             warnings.warn(f"frame {frame.index}: skipped for semantics ({exc})", RuntimeWarning, stacklevel=3)
             self.skipped.append(frame.index)
@@ -706,9 +711,9 @@ class MapSemantics:
         self._small = {}
         if self._shape is not None:  # the open window's per-frame labels at the front end's size
             s = self.cfg.frontend_factor(self._shape[1])
-            h, w = self._shape[0] // s, self._shape[1] // s
+            pick = block_pixels(self._shape[0] // s, self._shape[1] // s, s)
             for i in self.open_window:
                 if i in self.targets:
-                    self._small[i] = self.targets[i].ids[: h * s: s, : w * s: s].cpu().numpy().astype(np.int64)
+                    self._small[i] = self.targets[i].ids[pick].cpu().numpy().astype(np.int64)
         if self.namer is not None and state.get("namer") is not None:
             self.namer.load_state_dict(state["namer"])
