@@ -18,7 +18,9 @@ before one lane adds them to global memory (kernels/lanes.py; identity on the CP
 
 Two forms of the same two kernels, sharing the per-pair arithmetic (``pair_alpha``,
 ``pair_backward``):
-- per pixel (``staged=False``, the CPU's): each thread reads the tile's Gaussians itself;
+- per pixel (``staged=False``, the CPU's): each thread reads the tile's Gaussians itself; Warp
+  runs a CPU launch on one thread, so a CPU render launches runs of tiles from several threads
+  (``first_tile``, every kernel's first argument; stamics_warp/render.py);
 - staged (``staged=True``, CUDA's): launched with ``wp.launch_tiled``, the block loads the tile's
   Gaussians BATCH at a time into shared memory (one element per thread, as gsplat does: centre,
   1/sigma, opacity, id, and colour + features and depth gathered through the ids) and every
@@ -191,6 +193,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         return T_final, last, gC, gD, gA
 
     def rasterize_forward(
+        first_tile: int,  # this launch's first tile (a CPU render is split among threads)
         tile_start: wp.array(dtype=wp.int32),  # [tiles]
         tile_end: wp.array(dtype=wp.int32),  # [tiles]
         sorted_ids: wp.array(dtype=wp.int32),  # [M]
@@ -213,7 +216,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         out_transmittance: wp.array(dtype=scalar),
         out_last: wp.array(dtype=wp.int32),
     ):
-        tid = wp.tid()
+        tid = wp.tid() + first_tile * TILE_SIZE * TILE_SIZE
         tile = tid // (TILE_SIZE * TILE_SIZE)
         p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
         if p[0] >= width or p[1] >= height:
@@ -246,6 +249,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         store_pixel(pix, acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq, out_transmittance, out_last)
 
     def rasterize_backward(
+        first_tile: int,  # this launch's first tile (a CPU render is split among threads)
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
         sorted_geometry: wp.array(dtype=vec4),
@@ -273,7 +277,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     ):
         # The lanes of a CUDA warp walk the same Gaussians in lockstep (no early exit: pixels
         # outside the image or past their last Gaussian contribute zeros).
-        tid = wp.tid()
+        tid = wp.tid() + first_tile * TILE_SIZE * TILE_SIZE
         tile = tid // (TILE_SIZE * TILE_SIZE)
         p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
         inside = p[0] < width and p[1] < height
@@ -307,6 +311,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                                  grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
 
     def rasterize_forward_staged(
+        first_tile: int,  # this launch's first tile (a CPU render is split among threads)
         tile_start: wp.array(dtype=wp.int32),
         tile_end: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
@@ -328,7 +333,8 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     ):
         # Every thread of the block reaches every tile operation (a collective): pixels outside
         # the image or already done keep loading batches with the others and skip their work.
-        tile, j = wp.tid()
+        block, j = wp.tid()
+        tile = block + first_tile
         p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
         inside = p[0] < width and p[1] < height
         fpx = scalar(p[0])
@@ -375,6 +381,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                         out_transmittance, out_last)
 
     def rasterize_backward_staged(
+        first_tile: int,  # this launch's first tile (a CPU render is split among threads)
         tile_start: wp.array(dtype=wp.int32),
         sorted_ids: wp.array(dtype=wp.int32),
         sorted_geometry: wp.array(dtype=vec4),
@@ -401,7 +408,8 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     ):
         # The block walks back from the last Gaussian any of its pixels used, BATCH at a time
         # through shared memory; every thread takes every step (collectives: tile loads, lanes).
-        tile, j = wp.tid()
+        block, j = wp.tid()
+        tile = block + first_tile
         p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
         inside = p[0] < width and p[1] < height
         start = tile_start[tile]

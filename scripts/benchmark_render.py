@@ -8,6 +8,7 @@ the same Gaussians in the same process.
 
     python scripts/benchmark_render.py                       # every device present
     python scripts/benchmark_render.py --devices cuda --gsplat
+    python scripts/benchmark_render.py --devices cpu --cpu-threads 1 0   # one thread, every core
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import warp as wp  # noqa: E402
 
 from stamics_warp.camera import Intrinsics  # noqa: E402
-from stamics_warp.render import RenderSettings, render  # noqa: E402
+from stamics_warp.render import RenderSettings, render, usable_cores  # noqa: E402
 
 KERNELS = {"default": None, "staged": True, "per-pixel": False}  # RenderSettings.staged
 RESOLUTIONS = {"640x480": Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480),
@@ -114,28 +115,33 @@ def main() -> None:
     ap.add_argument("--kernels", nargs="*", choices=list(KERNELS), default=["default"],
                     help="compositing kernels to time: staged (shared memory, CUDA's default), per-pixel "
                          "(the CPU's), default (the device's)")
+    ap.add_argument("--cpu-threads", nargs="*", type=int, default=[0],
+                    help="threads compositing a CPU render to time (0: one per usable core, the default)")
     args = ap.parse_args()
     wp.init()
     devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() and wp.is_cuda_available() else []))
     rows = []
     for device in devices:
-        name = torch.cuda.get_device_name() if device.startswith("cuda") else "CPU (Warp runs a CPU launch on one thread)"
+        name = torch.cuda.get_device_name() if device.startswith("cuda") else f"CPU ({usable_cores()} cores)"
+        threads = args.cpu_threads if device == "cpu" else [0]
         repeats = args.repeats or (20 if device.startswith("cuda") else 2)
         for res in args.resolutions:
             K = RESOLUTIONS[res]
-            for n, tile, kernels in itertools.product(args.counts, args.tiles, args.kernels):
+            for n, tile, kernels, cpu_threads in itertools.product(args.counts, args.tiles, args.kernels, threads):
                 if KERNELS[kernels] and not device.startswith("cuda"):
                     print(f"skipping staged kernels on {device}: they are CUDA's (Warp's CPU blocks are experimental)")
                     continue
-                first = tile == args.tiles[0] and kernels == args.kernels[0]
+                first = tile == args.tiles[0] and kernels == args.kernels[0] and cpu_threads == threads[0]
                 if first:
                     scene = make_scene(n, K, device)
                 # inputs unchecked, as inside the SLAM loops
-                settings = RenderSettings(check_inputs=False, tile_size=tile or None, staged=KERNELS[kernels])
+                settings = RenderSettings(check_inputs=False, tile_size=tile or None, staged=KERNELS[kernels],
+                                          cpu_threads=cpu_threads or None)
                 f = time_ms(lambda: ours(scene, K, settings, False), device, repeats)
                 fb = time_ms(lambda: ours(scene, K, settings, True), device, repeats)
                 kind = "staged" if settings.staged_for(device) else "per-pixel"
-                row = [name, res, f"{n:,}", str(settings.tile_for(device)), kind, f"{f:.2f}", f"{fb:.2f}",
+                row = [name, res, f"{n:,}", str(settings.tile_for(device)), kind, str(settings.threads_for(device)),
+                       f"{f:.2f}", f"{fb:.2f}",
                        f"{peak_memory_mb(device):.0f}"]
                 if args.gsplat and device.startswith("cuda") and first:
                     try:
@@ -146,7 +152,7 @@ def main() -> None:
                         row += [f"n/a ({type(exc).__name__})", ""]
                 rows.append(row)
                 print(" | ".join(row), flush=True)
-    header = ["device", "resolution", "Gaussians", "tile", "kernels", "forward ms", "fwd+bwd ms", "peak MB"]
+    header = ["device", "resolution", "Gaussians", "tile", "kernels", "threads", "forward ms", "fwd+bwd ms", "peak MB"]
     if args.gsplat:
         header += ["gsplat fwd ms", "gsplat fwd+bwd ms"]
     print()

@@ -276,12 +276,16 @@ class RenderConfig:
         cuda_graphs: replay the tracking and mapping iterations as CUDA graphs on CUDA
             (RenderSettings.cuda_graphs: one launch per iteration instead of some fifty from the
             host); false launches each operation from Python, for comparisons.
+        cpu_threads: threads compositing each render on the CPU (RenderSettings.cpu_threads);
+            null: one per core this process may use. A CPU run's figures differ in the last
+            digits between thread counts and repeat exactly for one count.
     """
 
     tile_size: int | None = None
     screen_dilation: float = 0.0
     staged: bool | None = None
     cuda_graphs: bool = True
+    cpu_threads: int | None = None
 
     def __post_init__(self):
         self.settings()  # RenderSettings checks the values
@@ -291,7 +295,7 @@ class RenderConfig:
         from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
 
         return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation,
-                              staged=self.staged, cuda_graphs=self.cuda_graphs)
+                              staged=self.staged, cuda_graphs=self.cuda_graphs, cpu_threads=self.cpu_threads)
 
 
 @dataclass

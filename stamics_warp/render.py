@@ -13,8 +13,11 @@ through a render raises (``retain_graph`` is supported, ``create_graph`` only to
 """
 from __future__ import annotations
 
+import functools
 import math
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import TypeVar
@@ -57,6 +60,11 @@ class RenderSettings:
             from the host each iteration. No effect on the CPU or on a single render.
         feature_geometry_grad: a loss on the feature channels moves the Gaussians' geometry
             (centres, radii, opacities) too; False lets it reach the feature channels only.
+        cpu_threads: threads compositing a CPU render (Warp runs a CPU launch on one thread, so
+            the render splits its tiles among these, each thread's gradients summed apart);
+            None: one per core this process may use. Results are deterministic for a given
+            count and differ between counts in the last bits of the gradients' sums. No effect
+            on CUDA.
     """
 
     near: float = 0.01
@@ -69,8 +77,11 @@ class RenderSettings:
     staged: bool | None = None
     cuda_graphs: bool = True
     feature_geometry_grad: bool = True
+    cpu_threads: int | None = None
 
     def __post_init__(self):
+        if self.cpu_threads is not None and not (isinstance(self.cpu_threads, int) and self.cpu_threads >= 1):
+            raise ValueError(f"RenderSettings.cpu_threads must be an integer >= 1 or None, got {self.cpu_threads!r}")
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:
             raise ValueError(f"RenderSettings.tile_size must be in [1, 32] or None, got {self.tile_size}")
         if not self.screen_dilation >= 0.0:
@@ -93,6 +104,20 @@ class RenderSettings:
             raise ValueError("RenderSettings.staged=True on the CPU needs wp.config.enable_cpu_blocks = True "
                              "(set before the kernels are first built), or staged=None/False")
         return self.staged
+
+    def threads_for(self, device: str) -> int:
+        if device.startswith("cuda"):
+            return 1
+        if self.cpu_threads is not None:
+            return self.cpu_threads
+        return usable_cores()
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
 @dataclass
@@ -185,6 +210,7 @@ class RasterState:
         self.device = device
         self.tile = settings.tile_for(device)
         self.staged = settings.staged_for(device)
+        self.threads = settings.threads_for(device)
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
         self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
@@ -397,16 +423,57 @@ def raster_forward(
     return st
 
 
-def _launch_raster(st: RasterState, kernel, inputs: list, outputs: list) -> None:
-    """Launch a compositing kernel over every tile: one block per tile, one thread per pixel."""
+# Runs of tiles per CPU thread: several, so that a thread given the busy part of the image
+# does not hold up the others, few, so that launching them stays cheap.
+CPU_RUNS_PER_THREAD = 4
+
+
+def _launch_raster(st: RasterState, kernel, inputs: list, outputs: list,
+                   thread_outputs: list[list] | None = None) -> None:
+    """Launch a compositing kernel over every tile: one block per tile, one thread per pixel.
+
+    On the CPU with ``st.threads`` > 1 the tiles are cut into runs, dealt round-robin to the
+    threads (the same runs to the same thread every time: deterministic), each run one launch.
+    ``thread_outputs[t - 1]`` are the outputs of thread t >= 1 where the kernel accumulates
+    (the backward); without them every thread writes ``outputs`` (the forward: disjoint pixels).
+    """
     num_tiles = st.tiles_x * st.tiles_y
     block = st.tile * st.tile
     if st.staged:
-        wp.launch_tiled(kernel, dim=[num_tiles], inputs=inputs, outputs=outputs, device=st.device,
+        wp.launch_tiled(kernel, dim=[num_tiles], inputs=[0, *inputs], outputs=outputs, device=st.device,
                         block_dim=block, record_tape=False)
-    else:
-        wp.launch(kernel, dim=num_tiles * block, inputs=inputs, outputs=outputs, device=st.device,
+        return
+    threads = min(st.threads, num_tiles)
+    if threads == 1:
+        wp.launch(kernel, dim=num_tiles * block, inputs=[0, *inputs], outputs=outputs, device=st.device,
                   block_dim=block, record_tape=False)
+        return
+    # tile 0 alone first, on this thread: its launch loads the kernel's module before the
+    # helpers launch it; the other tiles in runs dealt round-robin
+    cuts = threads * CPU_RUNS_PER_THREAD
+    bounds = [1 + (num_tiles - 1) * r // cuts for r in range(cuts + 1)]
+    runs = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
+
+    def launch(first: int, count: int, thread: int) -> None:
+        outs = outputs if thread == 0 or thread_outputs is None else thread_outputs[thread - 1]
+        wp.launch(kernel, dim=count * block, inputs=[first, *inputs], outputs=outs, device=st.device,
+                  block_dim=block, record_tape=False)
+
+    def work(thread: int) -> None:
+        for lo, hi in runs[thread::threads]:
+            launch(lo, hi - lo, thread)
+
+    launch(0, 1, 0)
+    futures = [_cpu_pool(threads).submit(work, t) for t in range(1, threads)]
+    work(0)
+    for f in futures:
+        f.result()
+
+
+@functools.lru_cache(maxsize=None)
+def _cpu_pool(threads: int) -> ThreadPoolExecutor:
+    """The helper threads of CPU renders split ``threads`` ways (the caller is the first)."""
+    return ThreadPoolExecutor(max_workers=threads - 1, thread_name_prefix="stamics-raster")
 
 
 def raster_backward(
@@ -445,14 +512,27 @@ def raster_backward(
     g_depth = _array(pool, "grad_depth", n, st.scalar, device, zero=True)
     g_opacity = _array(pool, "grad_opacity", n, st.scalar, device, zero=True)
     pose_partial = _array(pool, "pose_partial", int(POSE_GRAD_SLOTS) if want_pose else 1, types.mat44, device, zero=True)
+    raster_grads = [g_xy, g_sigma, g_depth, g_opacity, out["values"]]
+    # the CPU's helper threads accumulate into their own arrays, summed into these afterwards
+    # (Warp's CPU atomics are plain additions)
+    helpers = min(st.threads, st.tiles_x * st.tiles_y) - 1
+    names = ("grad_xy", "grad_sigma", "grad_depth", "grad_opacity", f"grad_values{st.num_channels}")
+    thread_grads = [[_array(pool, f"{name}.thread{t}", n, a.dtype, device, zero=True) for name, a in zip(names, raster_grads)]
+                    for t in range(1, helpers + 1)]
     _launch_raster(
         st, bwd,
         inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
                 int(want_appearance), int(st.settings.feature_geometry_grad), st.out_transmittance, st.out_last,
                 grad_values, grad_depth, grad_alpha],
-        outputs=[g_xy, g_sigma, g_depth, g_opacity, out["values"]],
+        outputs=raster_grads,
+        thread_outputs=thread_grads,
     )
+    summed = len(raster_grads) if want_appearance else 3  # opacity and colour stay zero without appearance
+    for grads in thread_grads:
+        for src, dst in zip(grads[:summed], raster_grads[:summed]):
+            wp.launch(make_accumulate_kernel(dst.dtype), dim=n, inputs=[src], outputs=[dst], device=device,
+                      record_tape=False)
     wp.launch(
         kern.project_gaussians_backward, dim=n,
         inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,

@@ -584,3 +584,52 @@ def test_feature_loss_kept_off_the_geometry(device):
 def test_sixteen_feature_channels_match_the_reference():
     """The SLAM's channel width (16, a 19-float value vector) renders like the float64 reference."""
     assert_forward_matches(random_scene(7, c=16), torch.eye(4))
+
+
+# ------------------------------------------------------------------------------ CPU threads
+@pytest.mark.parametrize("map_grad", [True, False])  # mapping's backward, and tracking's (pose only)
+def test_cpu_threads_render_like_one_thread(map_grad):
+    """A CPU render split among threads: the same pixels exactly, the same gradients up to the
+    order of their sums, and the same bits again for the same thread count."""
+    params, loss = _params(6), _loss_fn(6, 2)
+
+    def run(threads: int, budget: IntersectionBudget | None = None):
+        ps = {k: v.detach().clone().requires_grad_(map_grad or k in ("quat", "trans")) for k, v in params.items()}
+        out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"],
+                     pose_matrix(ps["quat"], ps["trans"]), K, RenderSettings(min_alpha=1e-7, cpu_threads=threads),
+                     budget)
+        loss(out).backward()
+        return out, {k: v.grad for k, v in ps.items() if v.grad is not None}
+
+    assert RenderSettings().tile_for("cpu") == 4 and (K.width // 4) * (K.height // 4) > 8 * 4  # runs for every thread
+    (one, g_one), (three, g_three), (eight, g_eight) = run(1), run(3), run(8)
+    # the SLAM loops' way: a budget whose renders share their arrays, the helpers' gradients included
+    budget = IntersectionBudget(reuse_buffers=True)
+    budget.begin()
+    run(3, budget)
+    again, g_again = run(3, budget)  # into the first one's arrays, cleared
+    assert budget.end() and any(".thread2" in name for name in budget.buffers)
+    assert set(g_one) == ({"means", "log_radii", "opacity_logits", "colors", "features", "quat", "trans"}
+                          if map_grad else {"quat", "trans"})
+    for name in FIELDS:
+        for out in (three, eight):
+            assert torch.equal(getattr(out, name), getattr(one, name)), name
+    for name, want in g_one.items():
+        assert want.abs().max() > 0, name
+        for got in (g_three, g_eight):
+            torch.testing.assert_close(got[name], want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
+        assert torch.equal(g_again[name], g_three[name]), name
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5])
+def test_cpu_threads_must_be_a_positive_integer(bad):
+    with pytest.raises(ValueError, match="cpu_threads"):
+        RenderSettings(cpu_threads=bad)
+
+
+def test_cpu_threads_default_to_the_usable_cores():
+    from stamics_warp.render import usable_cores  # noqa: PLC0415
+
+    assert RenderSettings().threads_for("cpu") == usable_cores() >= 1
+    assert RenderSettings(cpu_threads=5).threads_for("cpu") == 5
+    assert RenderSettings(cpu_threads=5).threads_for("cuda:0") == 1

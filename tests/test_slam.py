@@ -29,7 +29,11 @@ SCENE_KEYS = (f"data.scene_frames={FRAMES}", "data.scene_width=96", "data.scene_
 
 
 def small_config(scene: Path, *extra: str):
-    return load_config("default", [f"data.root={scene}", *SCENE_KEYS, "device=cpu", "mapping.iters=12",
+    # One render thread: on this 96x72 scene the last bits of the gradients' sums, which the
+    # thread count moves (RenderSettings.cpu_threads), swing ATE over 0.14-0.25 cm (1-7 threads)
+    # and the map's instance mIoU over 0.74-0.77 (1-3 threads, measured); the bounds below hold
+    # for one count, whatever cores the machine has. test_render.py checks the threaded render.
+    return load_config("default", [f"data.root={scene}", *SCENE_KEYS, "device=cpu", "mapping.iters=12", "render.cpu_threads=1",
                                    "output.checkpoint_every=2", "output.export_usd=false", *extra])
 
 
@@ -44,8 +48,9 @@ def test_tracks_within_tolerance_of_ground_truth(full_run):
 
     m = full_run.metrics
     assert m["frames"] == FRAMES
-    # 96x72 pixels, 40 tracking iterations: 0.1 cm measured; the tolerance is 0.25 cm, and well
-    # under what a camera that never moved would score (the truth moves about 1.2 cm).
+    # 96x72 pixels, 40 tracking iterations: 0.18 cm measured (one render thread); the tolerance
+    # is 0.25 cm, and half what a camera that never moved would score (the truth moves about
+    # 1.2 cm: 0.40 cm).
     _, gt = read_tum(full_run.out_dir / "traj_gt.txt")
     static = ate(np.repeat(gt[:1], len(gt), axis=0), gt).rmse_m * 100
     assert m["ate_rmse_cm"] < 0.25, m
