@@ -210,7 +210,7 @@ class RasterState:
         self.device = device
         self.tile = settings.tile_for(device)
         self.staged = settings.staged_for(device)
-        self.threads = settings.threads_for(device)
+        self.threads = 1 if self.staged else settings.threads_for(device)  # the staged form: one launch, as on CUDA
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
         self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
