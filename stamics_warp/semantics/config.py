@@ -239,9 +239,10 @@ class SemanticsConfig:
             frame is densified with zero channels and its mapping iterations start; at
             iteration ``overlap_iters`` the host labels the frame (while the GPU runs the queued
             iterations), the Gaussians still without an instance take their pixel's code
-            (label_unlabelled) and the frame's target joins the remaining iterations. ``auto``:
-            overlapped on a GPU, serial on the CPU (where nothing runs beside the host); it
-            becomes the default once measured on the GPU machine (tested on the CPU only so far).
+            (label_unlabelled) and the frame's target joins the remaining iterations. ``auto``
+            (the default): overlapped on a GPU, serial on the CPU (where nothing runs beside the
+            host); room0 on an H100, same call: 0.679 s/frame against serial's 0.695, the same
+            agreement with S_updated (0.960 / 0.959; docs/benchmarks.md).
             Frames without mapping, the first frame and runs with ``tracking_weight`` > 0 are
             always serial.
         overlap_iters: the mapping iteration at which an overlapped frame is labelled (capped
@@ -304,7 +305,7 @@ class SemanticsConfig:
     decode_min_dot: float = 0.5
     consistency: bool = True
     frontend_width: int = 320
-    pipeline: SemanticPipeline = SemanticPipeline.SERIAL
+    pipeline: SemanticPipeline = SemanticPipeline.AUTO
     overlap_iters: int = 16
     resolution: SemanticResolution = SemanticResolution.FRAME
     segmenter: SegmenterKind = SegmenterKind.RGBD
