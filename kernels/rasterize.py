@@ -14,7 +14,10 @@ Forward, per pixel, over the tile's Gaussians sorted by depth:
 Backward walks the same Gaussians in reverse from the last one used and recovers
 T_i = T_{i+1} / (1 - alpha_i) from the final transmittance, so nothing per Gaussian-pixel pair
 is stored. The lanes of a CUDA warp walk the list together and sum each Gaussian's gradients
-before one lane adds them to global memory (kernels/lanes.py; identity on the CPU).
+before adding them to global memory (kernels/lanes.py; identity on the CPU): in mapping one
+reduce-scatter leaves lane l with value l, and the lanes add side by side. When the features'
+loss may not move the geometry (``feature_geometry=False``) the backward carries only the colour
+in its sums behind each Gaussian: fewer registers, more blocks per SM.
 
 Two forms of the same two kernels, sharing the per-pair arithmetic (``pair_alpha``,
 ``pair_backward``):
@@ -31,7 +34,8 @@ import functools
 
 import warp as wp
 
-from stamics_warp.kernels.lanes import LANE_SUM, lane_any, lane_leader, lane_max
+from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, lane_any, lane_count, lane_index, lane_max,
+                                        lane_scatter_sum)
 from stamics_warp.kernels.precision import float_types, kernel_module
 
 
@@ -56,31 +60,47 @@ def _value_vector(num_channels: int, scalar):
     return wp.types.vector(length=num_channels, dtype=scalar)
 
 
-def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32):
+def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32,
+                           feature_geometry: bool = True):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
+
+    ``feature_geometry=False`` builds a backward in which the feature channels' gradients reach
+    only the channels, not the geometry (RenderSettings.feature_geometry_grad): it carries the
+    colour alone in its sums behind each Gaussian, 32 fewer registers at 16 channels, which
+    is what keeps two 256-thread blocks on an SM. The forward is the same either way.
 
     ``staged`` builds the shared-memory form, launched with ``wp.launch_tiled(kernel,
     dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
     ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``. ``scalar``: wp.float32
     (the renderer's) or wp.float64 (kernels/precision.py). Built once per set of arguments."""
-    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar)
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3)
 
 
 @functools.lru_cache(maxsize=None)
-def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar):
+def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar, feature_geometry: bool):
     vecF = value_vector(num_channels, scalar)
+    # the values the geometry gradients see: all, or the colour alone
+    vecG = value_vector(num_channels if feature_geometry else 3, scalar)
     types = float_types(scalar)
     vec2, vec4 = types.vec2, types.vec4
     lane_sum = LANE_SUM[scalar]
     # float32: each kernel its own Warp module, the functions in this file's (as always);
     # float64: the forward and backward of one build share a module, one compilation
     func_module = kernel_module(scalar, f"stamics_warp.kernels.rasterize_float64_{num_channels}_{tile_size}"
-                                        f"_{'staged' if staged else 'per_pixel'}")
+                                        f"_{'staged' if staged else 'per_pixel'}"
+                                        f"{'' if feature_geometry else '_colour_geometry'}")
     module = "unique" if func_module is None else func_module
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
     BLOCK = wp.constant(tile_size * tile_size)
     BATCH = wp.constant(tile_size * tile_size)  # Gaussians per shared-memory batch: one per thread
+    # the backward's per-Gaussian sums: 3 + C values and 6 geometry/opacity gradients in one
+    # reduce-scatter while they fit a warp's lanes (kernels/lanes.py)
+    packed_count = num_channels + 6
+    wide = packed_count > 32
+    scatter_width = min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
+    vecP = wp.types.vector(length=scatter_width, dtype=scalar)
+    scatter_all = lane_scatter_sum(scatter_width, scalar)
 
     @wp.func(module=func_module)
     def pair_alpha(q: vec4, opacity: scalar, fpx: scalar, fpy: scalar, alpha_max: scalar):
@@ -96,14 +116,14 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     @wp.func(module=func_module)
     def pair_backward(
         q: vec4, dx: scalar, dy: scalar, gauss: scalar, a_raw: scalar, a: scalar, alpha_max: scalar,
-        val: vecF, d: scalar, T: scalar, behind: vecF, behind_d: scalar,
-        gC: vecF, gG: vecF, gD: scalar, gA: scalar, T_final: scalar,
+        val: vecG, d: scalar, T: scalar, behind: vecG, behind_d: scalar,
+        gC: vecF, gG: vecG, gD: scalar, gA: scalar, T_final: scalar,
     ):
         """One used Gaussian-pixel pair of the backward, walking back to front.
 
         Returns T, behind, behind_d updated past this Gaussian and its gradients (colour and
-        features, depth, opacity, centre, sigma). ``gG`` is ``gC`` as the geometry sees it (the
-        feature channels zeroed when their loss must not move the Gaussians)."""
+        features, depth, opacity, centre, sigma). ``val``, ``behind`` and ``gG`` are the values,
+        the sums behind and ``gC`` as the geometry sees them (``geometry_part``)."""
         inv_om = scalar(1.0) / (scalar(1.0) - a)  # the one division per used Gaussian-pixel pair
         T_in = T * inv_om  # transmittance in front of this Gaussian
         w = a * T_in
@@ -126,28 +146,79 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     def write_pair_gradients(
         used: int, g: int, want_appearance: int,
         g_val: vecF, g_d: scalar, g_o: scalar, g_xy: vec2, g_s: vec2,
-        grad_xy: wp.array(dtype=vec2), grad_sigma: wp.array(dtype=vec2), grad_depth: wp.array(dtype=scalar),
-        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array(dtype=vecF),
+        grad_xy: wp.array2d(dtype=scalar), grad_sigma: wp.array2d(dtype=scalar), grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array2d(dtype=scalar),
     ):
-        """Sum a Gaussian's gradients over the warp's lanes and let one lane add them.
+        """Sum a Gaussian's gradients over the warp's lanes and add them to global memory.
 
-        Every lane of the warp calls it together (the collectives need them all)."""
+        The gradient arrays are scalar views ([N, 2] centre and sigma, [N, 3 + C] colour and
+        features). On CUDA one reduce-scatter sums every value at once (kernels/lanes.py), lane l
+        ending with value l, and the lanes add their values together: coalesced scalar atomics
+        instead of one lane adding 3 + C + 6. Every lane of the warp calls it together."""
         if lane_any(used) == 0:
             return
-        g_d = lane_sum(g_d)
-        g_xy = vec2(lane_sum(g_xy[0]), lane_sum(g_xy[1]))
-        g_s = vec2(lane_sum(g_s[0]), lane_sum(g_s[1]))
-        if want_appearance != 0:
-            g_o = lane_sum(g_o)
-            for ch in range(NUM_CHANNELS):
-                g_val[ch] = lane_sum(g_val[ch])
-        if lane_leader() != 0:
+        if lane_count() == 1:  # the CPU: one thread, plain additions
             wp.atomic_add(grad_depth, g, g_d)
-            wp.atomic_add(grad_xy, g, g_xy)
-            wp.atomic_add(grad_sigma, g, g_s)
+            for c in range(2):
+                wp.atomic_add(grad_xy, g, c, g_xy[c])
+                wp.atomic_add(grad_sigma, g, c, g_s[c])
             if want_appearance != 0:
                 wp.atomic_add(grad_opacity, g, g_o)
-                wp.atomic_add(grad_vals, g, g_val)
+                for ch in range(NUM_CHANNELS):
+                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
+            return
+        lane = lane_index()
+        if want_appearance == 0:
+            # tracking's five values, one butterfly sum each: a reduce-scatter here took the
+            # kernel from 80 registers to 96, three 256-thread blocks per SM to two
+            g_d = lane_sum(g_d)
+            for c in range(2):
+                g_xy[c] = lane_sum(g_xy[c])
+                g_s[c] = lane_sum(g_s[c])
+            if lane == 0:
+                wp.atomic_add(grad_depth, g, g_d)
+                for c in range(2):
+                    wp.atomic_add(grad_xy, g, c, g_xy[c])
+                    wp.atomic_add(grad_sigma, g, c, g_s[c])
+            return
+        if wp.static(wide):  # more values than lanes: one butterfly sum per value, lane 0 adds them
+            g_d = lane_sum(g_d)
+            g_o = lane_sum(g_o)
+            for c in range(2):
+                g_xy[c] = lane_sum(g_xy[c])
+                g_s[c] = lane_sum(g_s[c])
+            for ch in range(NUM_CHANNELS):
+                g_val[ch] = lane_sum(g_val[ch])
+            if lane == 0:
+                wp.atomic_add(grad_depth, g, g_d)
+                wp.atomic_add(grad_opacity, g, g_o)
+                for c in range(2):
+                    wp.atomic_add(grad_xy, g, c, g_xy[c])
+                    wp.atomic_add(grad_sigma, g, c, g_s[c])
+                for ch in range(NUM_CHANNELS):
+                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
+        else:
+            # lanes 0..K-1: colour + features, then depth, centre x/y, sigma x/y, opacity
+            packed = vecP()
+            for ch in range(wp.static(num_channels)):  # unrolled: constant indices keep it in registers
+                packed[ch] = g_val[ch]
+            packed[NUM_CHANNELS] = g_d
+            packed[NUM_CHANNELS + 1] = g_xy[0]
+            packed[NUM_CHANNELS + 2] = g_xy[1]
+            packed[NUM_CHANNELS + 3] = g_s[0]
+            packed[NUM_CHANNELS + 4] = g_s[1]
+            packed[NUM_CHANNELS + 5] = g_o
+            s = scatter_all(packed)
+            if lane < NUM_CHANNELS:
+                wp.atomic_add(grad_vals, g, lane, s)
+            elif lane == NUM_CHANNELS:
+                wp.atomic_add(grad_depth, g, s)
+            elif lane < NUM_CHANNELS + 3:
+                wp.atomic_add(grad_xy, g, lane - NUM_CHANNELS - 1, s)
+            elif lane < NUM_CHANNELS + 5:
+                wp.atomic_add(grad_sigma, g, lane - NUM_CHANNELS - 3, s)
+            elif lane == NUM_CHANNELS + 5:
+                wp.atomic_add(grad_opacity, g, s)
 
     @wp.func(module=func_module)
     def store_pixel(
@@ -163,14 +234,13 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         out_last[pix] = last
 
     @wp.func(module=func_module)
-    def geometry_view(gC: vecF, feature_geometry: int):
-        """The pixel's value gradient as the geometry gradients see it: the colour channels, and
-        the feature channels unless ``feature_geometry`` is 0."""
-        gG = gC
-        if feature_geometry == 0:
-            for ch in range(3, NUM_CHANNELS):
-                gG[ch] = scalar(0.0)
-        return gG
+    def geometry_part(v: vecF):
+        """The part of a colour + features vector that the geometry gradients see: all of it, or
+        the colour alone when the features' loss must not move the Gaussians."""
+        if wp.static(feature_geometry):
+            return v
+        else:
+            return vecG(v[0], v[1], v[2])
 
     @wp.func(module=func_module)
     def load_pixel_gradients(
@@ -262,18 +332,17 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         min_alpha: scalar,
         alpha_max: scalar,
         want_appearance: int,  # 0: skip colour/feature/opacity gradients (tracking needs none)
-        feature_geometry: int,  # 0: the feature channels' gradients do not reach the geometry
         out_transmittance: wp.array(dtype=scalar),  # [H * W] final T
         out_last: wp.array(dtype=wp.int32),  # [H * W] one past the last Gaussian used
         grad_values: wp.array(dtype=vecF),  # [H * W] d loss / d (colour, features)
         grad_depth_img: wp.array(dtype=scalar),  # [H * W]
         grad_alpha_img: wp.array(dtype=scalar),  # [H * W] d loss / d silhouette
-        # outputs, [N], accumulated with atomics
-        grad_xy: wp.array(dtype=vec2),
-        grad_sigma: wp.array(dtype=vec2),
-        grad_depth: wp.array(dtype=scalar),
-        grad_opacity: wp.array(dtype=scalar),
-        grad_vals: wp.array(dtype=vecF),
+        # outputs, accumulated with atomics: scalar views of the [N] gradient arrays
+        grad_xy: wp.array2d(dtype=scalar),  # [N, 2]
+        grad_sigma: wp.array2d(dtype=scalar),  # [N, 2]
+        grad_depth: wp.array(dtype=scalar),  # [N]
+        grad_opacity: wp.array(dtype=scalar),  # [N]
+        grad_vals: wp.array2d(dtype=scalar),  # [N, 3 + C]
     ):
         # The lanes of a CUDA warp walk the same Gaussians in lockstep (no early exit: pixels
         # outside the image or past their last Gaussian contribute zeros).
@@ -287,9 +356,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         fpy = scalar(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
-        gG = geometry_view(gC, feature_geometry)
+        gG = geometry_part(gC)
         T = T_final
-        behind = vecF()  # sum over later Gaussians of w_j c_j
+        behind = vecG()  # sum over later Gaussians of w_j c_j (as the geometry sees them)
         behind_d = scalar(0.0)
         k = lane_max(last) - 1
         while k >= start:
@@ -304,7 +373,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             g = sorted_ids[k]
             if used:
                 T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                    q, dx, dy, gauss, a_raw, a, alpha_max, values[g], depth[g], T, behind, behind_d,
+                    q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(values[g]), depth[g], T, behind, behind_d,
                     gC, gG, gD, gA, T_final)
             k -= 1
             write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
@@ -394,17 +463,16 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         min_alpha: scalar,
         alpha_max: scalar,
         want_appearance: int,
-        feature_geometry: int,
         out_transmittance: wp.array(dtype=scalar),
         out_last: wp.array(dtype=wp.int32),
         grad_values: wp.array(dtype=vecF),
         grad_depth_img: wp.array(dtype=scalar),
         grad_alpha_img: wp.array(dtype=scalar),
-        grad_xy: wp.array(dtype=vec2),
-        grad_sigma: wp.array(dtype=vec2),
+        grad_xy: wp.array2d(dtype=scalar),
+        grad_sigma: wp.array2d(dtype=scalar),
         grad_depth: wp.array(dtype=scalar),
         grad_opacity: wp.array(dtype=scalar),
-        grad_vals: wp.array(dtype=vecF),
+        grad_vals: wp.array2d(dtype=scalar),
     ):
         # The block walks back from the last Gaussian any of its pixels used, BATCH at a time
         # through shared memory; every thread takes every step (collectives: tile loads, lanes).
@@ -418,9 +486,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         fpy = scalar(p[1])
         T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
                                                          grad_depth_img, grad_alpha_img)
-        gG = geometry_view(gC, feature_geometry)
+        gG = geometry_part(gC)
         T = T_final
-        behind = vecF()
+        behind = vecG()
         behind_d = scalar(0.0)
         hi = wp.tile_max(wp.tile(last))[0]
         while hi > start:
@@ -443,8 +511,8 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                 g = ids[i]
                 if used:
                     T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                        q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], batch_depth[i], T, behind, behind_d,
-                        gC, gG, gD, gA, T_final)
+                        q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
+                        behind, behind_d, gC, gG, gD, gA, T_final)
                 write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
                                      grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             hi = lo

@@ -470,6 +470,12 @@ def _launch_raster(st: RasterState, kernel, inputs: list, outputs: list,
         f.result()
 
 
+def _scalar_views(grads: list[wp.array], scalar) -> list[wp.array]:
+    """The backward kernel's view of its gradient arrays: vector arrays as [N, length] scalars
+    (the warp's lanes each add one component)."""
+    return [a if a.dtype == scalar else a.view(scalar) for a in grads]
+
+
 @functools.lru_cache(maxsize=None)
 def _cpu_pool(threads: int) -> ThreadPoolExecutor:
     """The helper threads of CPU renders split ``threads`` ways (the caller is the first)."""
@@ -491,7 +497,8 @@ def raster_backward(
     """
     device = st.device
     kern, types = st.kernels, st.kernels.types
-    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar)
+    vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar,
+                                          feature_geometry=st.settings.feature_geometry_grad)
     n = st.means.shape[0]
     K = st.intrinsics
     drawn = n > 0 and st.capacity > 0
@@ -523,10 +530,10 @@ def raster_backward(
         st, bwd,
         inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
                 K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
-                int(want_appearance), int(st.settings.feature_geometry_grad), st.out_transmittance, st.out_last,
+                int(want_appearance), st.out_transmittance, st.out_last,
                 grad_values, grad_depth, grad_alpha],
-        outputs=raster_grads,
-        thread_outputs=thread_grads,
+        outputs=_scalar_views(raster_grads, st.scalar),
+        thread_outputs=[_scalar_views(grads, st.scalar) for grads in thread_grads],
     )
     summed = len(raster_grads) if want_appearance else 3  # opacity and colour stay zero without appearance
     for grads in thread_grads:

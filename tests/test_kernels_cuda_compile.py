@@ -41,11 +41,14 @@ def test_kernel_module_compiles_for_cuda(module, nvrtc, tmp_path):
 
 
 @pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
-@pytest.mark.parametrize("num_channels", [3, 4, 19])
-def test_rasterizer_compiles_for_cuda(num_channels, staged, nvrtc, tmp_path):
+@pytest.mark.parametrize("num_channels,feature_geometry", [(3, True), (4, True), (4, False), (19, True), (19, False),
+                                                           (40, False)])  # colour alone: one build
+def test_rasterizer_compiles_for_cuda(num_channels, staged, feature_geometry, nvrtc, tmp_path):
     """Forward and backward (with the warp-lane sums and, staged, the shared-memory batches)
-    for colour, colour + one feature, and colour + the 16 semantic channels of the SLAM map."""
-    _, forward, backward = rasterize.make_rasterize_kernels(num_channels, 16, staged)
+    for colour, colour + one feature, colour + the 16 semantic channels of the SLAM map, and
+    more values than a warp has lanes (one sum per value); the backward with and without the
+    features' gradients reaching the geometry."""
+    _, forward, backward = rasterize.make_rasterize_kernels(num_channels, 16, staged, feature_geometry=feature_geometry)
     for kernel in (forward, backward):
         assert len(_compile_to_ptx(kernel.module, tmp_path / kernel.key)) == 1
 
@@ -62,3 +65,31 @@ def test_float64_kernels_compile_for_cuda(staged, nvrtc, tmp_path):
     _, forward, backward = rasterize.make_rasterize_kernels(5, 16, staged, wp.float64)
     assert forward.module is backward.module
     assert len(_compile_to_ptx(forward.module, tmp_path / "rasterize")) == 1
+
+
+# ------------------------------------------------------------------ registers (scripts/kernel_registers.py)
+def test_blocks_per_sm_follows_the_register_file():
+    from scripts_kernel_registers import blocks_per_sm
+
+    # 64K registers an SM, 256-thread blocks, per-thread counts allocated in multiples of 8
+    assert [blocks_per_sm(r) for r in (32, 64, 80, 81, 126, 128, 129, 155)] == [8, 4, 3, 2, 2, 2, 1, 1]
+
+
+def test_cubin_reader_rejects_other_files():
+    from scripts_kernel_registers import cubin_registers
+
+    with pytest.raises(ValueError, match="ELF"):
+        cubin_registers(b"not a cubin at all, just some bytes")
+
+
+def test_colour_geometry_backward_keeps_two_blocks_per_sm(nvrtc, capsys):
+    """The backward at the SLAM map's 16 channels with the features kept off the geometry
+    (the default) needs fewer registers than with them, few enough for two blocks per SM."""
+    from scripts_kernel_registers import main, rows
+
+    table = {(r["kernel"], r["values"], r["features move geometry"]): r for r in rows([3, 19], ["staged"], CUDA_ARCH)}
+    assert table["backward", 19, "no"]["registers"] < table["backward", 19, "yes"]["registers"]
+    assert table["backward", 19, "no"]["blocks of 256 / SM"] >= 2
+    assert all(0 < r["registers"] <= 255 for r in table.values())
+    assert main(["--channels", "3", "--arch", str(CUDA_ARCH)]) == 0
+    assert "| backward | 3 | staged |" in capsys.readouterr().out
