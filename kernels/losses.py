@@ -8,6 +8,9 @@ weights of the depth and the colour term (0 outside the tracking mask):
 Mapping, the L1 and coverage terms of stamics_warp.mapping.mapping_loss, v the valid-depth
 pixels, n_v their number (read on the device), P the pixel count:
     e_p = v_p (w_d |D_p / s_p - D_obs_p| + w_s (1 - S_p)) / n_v + w_c sum_c |C_pc - C_obs_pc| / (3 P)
+Semantics (stamics_warp.losses.semantic_l1 is the definition), F the C rendered feature channels,
+T_p the code of the pixel's target instance (looked up here, not gathered into an image first):
+    e_p = [pixel has a target and S_p > threshold] mean_c |F_pc - T_pc|
 """
 import warp as wp
 
@@ -136,3 +139,47 @@ def mapping_l1_backward(
         if s >= s_min:  # d (D / max(s, s_min)) / d s = -D / s^2 above the floor, 0 below
             gs -= kd * depth[p] * inv * inv
         grad_silhouette[p] = gs
+
+
+@wp.kernel
+def semantic_l1_forward(
+    features: wp.array2d(dtype=float),  # [P, C] rendered S
+    silhouette: wp.array(dtype=float),  # [P]
+    ids: wp.array(dtype=wp.int64),  # [P] target instance (0 = none)
+    lut: wp.array(dtype=wp.int64),  # [capacity] instance id -> row of table
+    table: wp.array2d(dtype=float),  # [rows, C] the instances' codes
+    threshold: float,
+    loss: wp.array(dtype=float),  # [P] mean_c |S_pc - T_pc| on counted pixels, else 0
+    counted: wp.array(dtype=float),  # [P] 1 where the pixel has a target and silhouette > threshold
+):
+    p = wp.tid()
+    loss[p] = 0.0
+    counted[p] = 0.0
+    i = ids[p]
+    if i <= wp.int64(0) or i >= wp.int64(lut.shape[0]) or not (silhouette[p] > threshold):
+        return
+    row = int(lut[int(i)])
+    channels = features.shape[1]
+    e = float(0.0)
+    for c in range(channels):
+        e += wp.abs(features[p, c] - table[row, c])
+    loss[p] = e / float(channels)
+    counted[p] = 1.0
+
+
+@wp.kernel
+def semantic_l1_backward(
+    features: wp.array2d(dtype=float),
+    ids: wp.array(dtype=wp.int64),
+    lut: wp.array(dtype=wp.int64),
+    table: wp.array2d(dtype=float),
+    counted: wp.array(dtype=float),
+    grad_out: wp.array(dtype=float),  # [1] d total / d sum_p loss_p
+    grad_features: wp.array2d(dtype=float),  # [P, C]
+):
+    p, c = wp.tid()
+    grad_features[p, c] = 0.0
+    if counted[p] == 0.0:
+        return
+    row = int(lut[int(ids[p])])
+    grad_features[p, c] = grad_out[0] * sign_of(features[p, c] - table[row, c]) / float(features.shape[1])

@@ -11,6 +11,9 @@ in two launches instead of some thirty: the tracking loop spent about 1.5 ms of 
 iteration on host time between launches (room0, H100; the gain itself is not measured yet).
 ``fused_mapping_l1`` does the same for the depth, colour and coverage terms of the mapping loss
 (``stamics_warp.mapping.mapping_loss``), whose iterations on TUM are bound by host time too.
+``fused_semantic_l1`` is ``semantic_l1`` with the targets' codes looked up per pixel inside the
+kernel: the mapping loop had gathered a [H, W, C] target image every semantic iteration (0.5 ms of
+its 8 ms on an H200 at 1200x680 and C = 16) and built the L1 from five element-wise operations.
 """
 from __future__ import annotations
 
@@ -20,7 +23,8 @@ import torch
 import warp as wp
 
 from stamics_warp.eval.image import SSIM_K1, SSIM_K2, gaussian_window
-from stamics_warp.kernels.losses import mapping_l1_backward, mapping_l1_forward, tracking_l1_backward, tracking_l1_forward
+from stamics_warp.kernels.losses import (mapping_l1_backward, mapping_l1_forward, semantic_l1_backward, semantic_l1_forward,
+                                         tracking_l1_backward, tracking_l1_forward)
 from stamics_warp.kernels.ssim import ssim_backward_columns, ssim_backward_rows, ssim_map_and_partials, ssim_rows
 from stamics_warp.render import warp_device
 
@@ -211,3 +215,70 @@ def semantic_l1(features: torch.Tensor, silhouette: torch.Tensor, target: torch.
     mask = (has_target & (silhouette.detach() > silhouette_threshold)).float()
     per_pixel = (features - target).abs().mean(-1)
     return (per_pixel * mask).sum(), mask.sum()
+
+
+class _SemanticL1(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, features, silhouette, ids, lut, table, threshold: float):
+        h, w, c = features.shape
+        p = h * w
+        f = features.detach().reshape(p, c).contiguous()
+        per_pixel = torch.empty(p, device=features.device)
+        counted = torch.empty(p, device=features.device)
+        ids_flat, lut, table = ids.reshape(p).contiguous(), lut.contiguous(), table.detach().float().contiguous()
+        with wp.ScopedDevice(warp_device(features.device)):
+            wp.launch(semantic_l1_forward, dim=p,
+                      inputs=[wp.from_torch(f), wp.from_torch(silhouette.detach().reshape(p).float().contiguous()),
+                              wp.from_torch(ids_flat), wp.from_torch(lut), wp.from_torch(table), float(threshold)],
+                      outputs=[wp.from_torch(per_pixel), wp.from_torch(counted)])
+        ctx.save_for_backward(f, ids_flat, lut, table, counted)
+        ctx.shape = features.shape
+        count = counted.sum()
+        ctx.mark_non_differentiable(count)
+        return per_pixel.sum(), count
+
+    @staticmethod
+    def backward(ctx, grad_total, grad_count):
+        f, ids_flat, lut, table, counted = ctx.saved_tensors
+        grad = torch.empty_like(f)
+        with wp.ScopedDevice(warp_device(f.device)):
+            # grad_total stays on the device (no host read)
+            wp.launch(semantic_l1_backward, dim=f.shape,
+                      inputs=[wp.from_torch(f), wp.from_torch(ids_flat), wp.from_torch(lut), wp.from_torch(table),
+                              wp.from_torch(counted), wp.from_torch(grad_total.reshape(1).float().contiguous())],
+                      outputs=[wp.from_torch(grad)])
+        return grad.reshape(ctx.shape), None, None, None, None, None
+
+
+def fused_semantic_l1(features: torch.Tensor, silhouette: torch.Tensor, ids: torch.Tensor, lut: torch.Tensor,
+                      table: torch.Tensor, silhouette_threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``semantic_l1`` with target = ``table[lut[ids]]`` and has_target = ``ids > 0``, the codes
+    looked up per pixel in one kernel; differentiable in ``features``.
+
+    Args:
+        features: [H, W, C] float32 rendered S; silhouette: [H, W] (its mask is taken detached).
+        ids: [H, W] int64 target instance per pixel (0 = none).
+        lut: [L] int64 row of ``table`` for each instance id; ids at or above L count as none.
+        table: [R, C] the instances' codes.
+    Returns:
+        (0-dim sum over counted pixels of mean_c |S_pc - T_pc|, 0-dim number of them), both on
+        the device (no host sync).
+    Raises:
+        ValueError: on mismatched shapes, dtypes or devices.
+    """
+    if features.ndim != 3 or features.dtype != torch.float32:
+        raise ValueError(f"features must be a float32 [H, W, C] render, got {features.dtype} {list(features.shape)}")
+    h, w, c = features.shape
+    for name, t, shape, dtype in (("silhouette", silhouette, (h, w), None), ("ids", ids, (h, w), torch.int64),
+                                  ("lut", lut, None, torch.int64), ("table", table, None, None)):
+        if shape is not None and tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {list(shape)} (features are [H, W, C]), got {list(t.shape)}")
+        if dtype is not None and t.dtype != dtype:
+            raise ValueError(f"{name} must be {dtype}, got {t.dtype}")
+        if t.device != features.device:
+            raise ValueError(f"{name} is on {t.device} but features are on {features.device}")
+    if lut.ndim != 1 or lut.numel() == 0:
+        raise ValueError(f"lut must be a non-empty [L] table of rows, got {list(lut.shape)}")
+    if table.ndim != 2 or table.shape[0] == 0 or table.shape[1] != c:
+        raise ValueError(f"table must be [R >= 1, C = {c}] codes, got {list(table.shape)}")
+    return _SemanticL1.apply(features, silhouette, ids, lut, table, float(silhouette_threshold))

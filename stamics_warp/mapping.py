@@ -6,7 +6,7 @@ L1 + w_c ((1 - s) L1 + s (1 - SSIM)) on colour, no silhouette mask, plus a cover
 keeps observed surfaces opaque; depth terms are means over valid-depth pixels. With semantics
 (``SemanticLoss``), the paper's semantic terms join it: w_s L1(S, code(target)) on pixels with
 a target and silhouette above 0.99, plus w_sc L1(S, code(S_updated)) (L_sc) on frames whose
-target is S_updated (``semantic_l1``).
+target is S_updated (``semantic_l1``, run as ``fused_semantic_l1``).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
-from stamics_warp.losses import fused_mapping_l1, fused_ssim, semantic_l1
+from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
 from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import block_pixels
@@ -294,9 +294,8 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
         out = render(params["means"].detach(), params["log_radii"].detach(), params["opacity_logits"].detach(),
                      params["colors"].detach(), params["features"], frame_w2c, strided_K,
                      settings if first else unchecked, strided_budget)
-        ids = frame_ids[pick]
-        total, count = semantic_l1(out.features, out.silhouette, tables.table[tables.lut[ids]], ids > 0,
-                                   semantics.silhouette_threshold)
+        total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids[pick], tables.lut, tables.table,
+                                         semantics.silhouette_threshold)
         feature_opt.zero_grad(set_to_none=True)
         (frame_weight * total / count.clamp_min(1.0)).backward()
         feature_opt.step()
@@ -308,8 +307,8 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
                      budget)
         loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
         if semantic:
-            total, count = semantic_l1(out.features, out.silhouette, tables.table[tables.lut[frame_ids]], frame_ids > 0,
-                                       semantics.silhouette_threshold)
+            total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids, tables.lut, tables.table,
+                                             semantics.silhouette_threshold)
             loss = loss + frame_weight * total / count.clamp_min(1.0)
         last_loss.copy_(loss.detach())
         opt.zero_grad(set_to_none=True)

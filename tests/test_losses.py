@@ -148,3 +148,68 @@ def test_fused_mapping_l1_rejects_bad_input():
         fused_mapping_l1(torch.zeros(4, 5, 3), z, z, torch.zeros(4, 6, 3), z, 1.0, 0.5, 1.0)
     with pytest.raises(ValueError, match="float32"):
         fused_mapping_l1(torch.zeros(4, 5, 3), z.double(), z, torch.zeros(4, 5, 3), z, 1.0, 0.5, 1.0)
+
+
+# ------------------------------------------------------------------------- semantic L1
+def semantic_inputs(device: str, h: int = 9, w: int = 11, c: int = 16):
+    """A render's channels and silhouette, target ids (some without a target, one past the
+    table), an id -> row table and the codes."""
+    g = torch.Generator().manual_seed(3)
+    features = torch.randn(h, w, c, generator=g)
+    silhouette = torch.rand(h, w, generator=g)
+    ids = torch.randint(0, 5, (h, w), generator=g)
+    ids[0, 0] = 300  # beyond the table: no target
+    lut = torch.tensor([0, 3, 1, 2, 4, 0, 0, 0])
+    table = torch.randn(6, c, generator=g)
+    return [t.to(device) for t in (features, silhouette, ids, lut, table)]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fused_semantic_l1_matches_semantic_l1(device):
+    from stamics_warp.losses import fused_semantic_l1, semantic_l1
+
+    features, silhouette, ids, lut, table = semantic_inputs(device)
+    leaf = features.clone().requires_grad_(True)
+    ref_leaf = features.clone().requires_grad_(True)
+    total, count = fused_semantic_l1(leaf, silhouette, ids, lut, table, 0.3)
+    known = torch.where(ids < lut.numel(), ids, torch.zeros_like(ids))
+    ref_total, ref_count = semantic_l1(ref_leaf, silhouette, table[lut[known]], known > 0, 0.3)
+    (2.5 * total).backward()
+    (2.5 * ref_total).backward()
+    torch.testing.assert_close(total, ref_total, rtol=1e-6, atol=1e-5)
+    assert float(count) == float(ref_count) > 0
+    torch.testing.assert_close(leaf.grad, ref_leaf.grad, rtol=0, atol=1e-7)
+    assert leaf.grad[0, 0].abs().sum() == 0  # the pixel past the table has no target
+
+
+def test_fused_semantic_l1_gradient_matches_finite_differences():
+    from stamics_warp.losses import fused_semantic_l1
+
+    features, silhouette, ids, lut, table = semantic_inputs("cpu", 4, 5, 3)
+    x = features.double().requires_grad_(True)
+
+    def f(v):  # the kernels run in float32: central differences with a step that L1's kinks stay clear of
+        return fused_semantic_l1(v.float(), silhouette, ids, lut, table, 0.3)[0].double()
+
+    f(x).backward()
+    step = 1e-3
+    numeric = torch.zeros_like(x)
+    for i in range(x.numel()):
+        e = torch.zeros_like(x).view(-1)
+        e[i] = step
+        numeric.view(-1)[i] = (f(x.detach() + e.view_as(x)) - f(x.detach() - e.view_as(x))) / (2 * step)
+    torch.testing.assert_close(x.grad, numeric, rtol=1e-3, atol=1e-3)
+
+
+def test_fused_semantic_l1_rejects_bad_input():
+    from stamics_warp.losses import fused_semantic_l1
+
+    features, silhouette, ids, lut, table = semantic_inputs("cpu")
+    with pytest.raises(ValueError, match="ids"):
+        fused_semantic_l1(features, silhouette, ids.int(), lut, table, 0.3)
+    with pytest.raises(ValueError, match="silhouette"):
+        fused_semantic_l1(features, silhouette[1:], ids, lut, table, 0.3)
+    with pytest.raises(ValueError, match="table"):
+        fused_semantic_l1(features, silhouette, ids, lut, table[:, :4], 0.3)
+    with pytest.raises(ValueError, match="features"):
+        fused_semantic_l1(features.double(), silhouette, ids, lut, table, 0.3)
