@@ -133,11 +133,6 @@ def _scatter_sum_snippet(width: int, ctype: str) -> str:
 
 # The reduce-scatter at each width and precision, spelled out: Warp reads a native function's
 # return type from its source (one decorator, a literal annotation).
-@wp.func_native(_scatter_sum_snippet(8, "float"))
-def lane_scatter_sum_8(x: wp.types.vector(8, wp.float32)) -> wp.float32:
-    ...
-
-
 @wp.func_native(_scatter_sum_snippet(16, "float"))
 def lane_scatter_sum_16(x: wp.types.vector(16, wp.float32)) -> wp.float32:
     ...
@@ -145,11 +140,6 @@ def lane_scatter_sum_16(x: wp.types.vector(16, wp.float32)) -> wp.float32:
 
 @wp.func_native(_scatter_sum_snippet(32, "float"))
 def lane_scatter_sum_32(x: wp.types.vector(32, wp.float32)) -> wp.float32:
-    ...
-
-
-@wp.func_native(_scatter_sum_snippet(8, "double"))
-def lane_scatter_sum_8_float64(x: wp.types.vector(8, wp.float64)) -> wp.float64:
     ...
 
 
@@ -164,12 +154,11 @@ def lane_scatter_sum_32_float64(x: wp.types.vector(32, wp.float64)) -> wp.float6
 
 
 _SCATTER_SUMS = {
-    (8, wp.float32): lane_scatter_sum_8, (16, wp.float32): lane_scatter_sum_16, (32, wp.float32): lane_scatter_sum_32,
-    (8, wp.float64): lane_scatter_sum_8_float64, (16, wp.float64): lane_scatter_sum_16_float64,
-    (32, wp.float64): lane_scatter_sum_32_float64,
+    (16, wp.float32): lane_scatter_sum_16, (32, wp.float32): lane_scatter_sum_32,
+    (16, wp.float64): lane_scatter_sum_16_float64, (32, wp.float64): lane_scatter_sum_32_float64,
 }
-# the widths lane_scatter_sum takes
-SCATTER_WIDTHS = (8, 16, 32)
+# the widths lane_scatter_sum takes: mapping's backward packs 3 + C + 6 >= 9 values
+SCATTER_WIDTHS = (16, 32)
 
 
 def lane_scatter_sum(width: int, scalar=wp.float32):

@@ -197,6 +197,11 @@ class MappingConfig:
         every: map every this many frames.
         keyframe_every: add a keyframe every this many frames.
         window: frames optimised together: the current one plus the best-overlapping keyframes.
+        max_keyframes: keyframes held at most (0: every one). A new keyframe beyond it evicts
+            the keyframe its view overlaps most (the most redundant view; the oldest where none
+            overlaps): this bounds the keyframes' memory on long sequences (images and semantic
+            targets on the map's device) and the overlap test's work, at max_keyframes x
+            (16 + 8 with semantics) bytes per pixel.
         overlap_samples: pixels sampled for keyframe overlap.
         lr_means, lr_colors, lr_opacity, lr_log_radii, lr_features: Adam learning rates
             (lr_features, of the semantic channels, is high because a relabelled Gaussian must
@@ -216,6 +221,7 @@ class MappingConfig:
     every: int = 1
     keyframe_every: int = 5
     window: int = 24
+    max_keyframes: int = 0
     overlap_samples: int = 1600
     lr_means: float = 1e-4
     lr_colors: float = 2.5e-3
@@ -231,8 +237,10 @@ class MappingConfig:
     scene_radius_divisor: float = 3.0
 
     def __post_init__(self):
-        for name in ("iters", "first_frame_iters", "window"):
+        for name in ("iters", "first_frame_iters", "window", "max_keyframes"):
             _check_at_least(name, getattr(self, name), 0)
+        if self.max_keyframes == 1:
+            raise ValueError("max_keyframes must be 0 (every keyframe) or at least 2 (the latest and one other), got 1")
         for name in ("every", "keyframe_every", "overlap_samples"):
             _check_at_least(name, getattr(self, name), 1)
         for name in ("lr_means", "lr_colors", "lr_opacity", "lr_log_radii", "lr_features",  # 0 freezes a parameter

@@ -2,7 +2,8 @@
 
 Overlap of keyframe k with the current frame = |P_cur ∩ P_k| / |P_cur|: the fraction of sampled
 valid-depth pixels of the current frame that, back-projected with the current pose, land inside
-keyframe k's image (20 px border, in front of the camera).
+keyframe k's image (20 px border, in front of the camera). With a cap on the keyframes held
+(``MappingConfig.max_keyframes``), a new keyframe evicts the one it overlaps most.
 """
 from __future__ import annotations
 
@@ -65,18 +66,18 @@ def keyframe_overlaps(
     pixels = valid[pick.to(valid.device)].flip(1)  # (x, y)
     pts_cam = backproject(depth, intrinsics, pixels)
     c2w = torch.linalg.inv(w2c)
-    pts_world = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
+    pts_world = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]  # [M, 3]
+    # every keyframe at once: one batched product whatever their number (a loop over them took
+    # a few small launches per keyframe, growing with the sequence)
+    poses = torch.stack([kf.w2c for kf in keyframes])  # [K, 4, 4]
+    p = torch.matmul(pts_world.unsqueeze(0), poses[:, :3, :3].transpose(1, 2)) + poses[:, None, :3, 3]  # [K, M, 3]
+    z = p[..., 2]
+    zs = z.clamp_min(1e-6)
     K = intrinsics
-    out = []
-    for kf in keyframes:
-        p = pts_world @ kf.w2c[:3, :3].T + kf.w2c[:3, 3]
-        z = p[:, 2]
-        zs = z.clamp_min(1e-6)
-        u = K.fx * p[:, 0] / zs + K.cx
-        v = K.fy * p[:, 1] / zs + K.cy
-        inside = (z > 0) & (u >= BORDER_PX) & (u < K.width - BORDER_PX) & (v >= BORDER_PX) & (v < K.height - BORDER_PX)
-        out.append(inside.float().mean())
-    return torch.stack(out).cpu()
+    u = K.fx * p[..., 0] / zs + K.cx
+    v = K.fy * p[..., 1] / zs + K.cy
+    inside = (z > 0) & (u >= BORDER_PX) & (u < K.width - BORDER_PX) & (v >= BORDER_PX) & (v < K.height - BORDER_PX)
+    return inside.float().mean(dim=1).cpu()  # [K]
 
 
 def select_keyframes(overlaps: torch.Tensor, window: int) -> list[int]:
@@ -90,3 +91,18 @@ def select_keyframes(overlaps: torch.Tensor, window: int) -> list[int]:
     if last not in chosen:
         chosen.append(last)
     return chosen
+
+
+def keyframe_to_evict(overlaps: torch.Tensor) -> int:
+    """Position of the keyframe a new one replaces when the store is full: the one the new
+    keyframe's view overlaps most (its view is the most redundant), the oldest among equals
+    (keyframes are in time order; with no overlap anywhere, the oldest).
+
+    Args:
+        overlaps: [K] the new keyframe's overlap with each held keyframe (``keyframe_overlaps``).
+    Raises:
+        ValueError: when there is no keyframe to evict.
+    """
+    if overlaps.numel() == 0:
+        raise ValueError("no keyframe to evict")
+    return int(torch.argmax(overlaps))  # the first of equal maxima

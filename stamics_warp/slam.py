@@ -23,7 +23,7 @@ from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_datase
 from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
-from stamics_warp.keyframes import Keyframe, keyframe_overlaps, select_keyframes
+from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_to_evict, select_keyframes
 from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
@@ -437,6 +437,7 @@ def run_slam(
         current = Keyframe(i, w2c, rgb, depth, target)
         map_stats = {"loss": float("nan")}
         t_map = time.perf_counter()
+        overlaps = None  # the current frame's overlap with each keyframe, where computed
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
@@ -450,6 +451,13 @@ def run_slam(
         if target is not None:
             window[i] = current
         if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
+            if 0 < cfg.mapping.max_keyframes <= len(keyframes):
+                if overlaps is None:
+                    overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
+                evicted = keyframes.pop(keyframe_to_evict(overlaps))
+                state.keyframe_ids.remove(evicted.index)
+                if semantics is not None and evicted.index not in window:
+                    semantics.release(evicted.index)  # a frame of the open window is released when it closes
             keyframes.append(current)
             state.keyframe_ids.append(i)
         if semantics is not None:

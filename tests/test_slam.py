@@ -368,3 +368,24 @@ def test_the_run_records_its_data_and_gravity_and_levels_its_map(small_scene, fu
     comments = _parse_header(ply, ply.read_bytes()).comments
     level = np.array(json.loads(next(c for c in comments if c.startswith("stamics_world_to_file ")).split(" ", 1)[1]))
     np.testing.assert_allclose(level[:3, :3] @ up.vector, [0.0, 1.0, 0.0], atol=1e-9)
+
+
+def test_keyframe_cap_bounds_the_keyframes_and_keeps_tracking(small_scene, tmp_path):
+    """mapping.max_keyframes: a keyframe every frame, at most 3 held; the run still tracks, the
+    checkpoint holds 3 keyframes, the latest among them, and a resumed run ends where an
+    uninterrupted one does."""
+    cfg = small_config(small_scene, "mapping.keyframe_every=1", "mapping.max_keyframes=3")
+    capped = run_slam(cfg, tmp_path / "capped", progress=False)
+    held = torch.load(tmp_path / "capped" / "checkpoint.pt", weights_only=False)["keyframe_ids"]
+    assert len(held) == 3 and held[-1] == FRAMES - 1 and held == sorted(held)
+    assert capped.metrics["ate_rmse_cm"] < 0.25, capped.metrics
+    run_slam(cfg, tmp_path / "resumed", progress=False, stop_after=4)
+    resumed = run_slam(cfg, tmp_path / "resumed", progress=False, resume=True)
+    np.testing.assert_allclose(resumed.est_c2w, capped.est_c2w, atol=1e-6)
+    assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["keyframe_ids"] == held
+
+
+@pytest.mark.parametrize("value, message", [("1", "at least 2"), ("-1", "max_keyframes")])
+def test_keyframe_cap_rejects_bad_values(value, message):
+    with pytest.raises(ValueError, match=message):
+        load_config("default", [f"mapping.max_keyframes={value}"])
