@@ -198,8 +198,9 @@ class MappingConfig:
         keyframe_every: add a keyframe every this many frames.
         window: frames optimised together: the current one plus the best-overlapping keyframes.
         max_keyframes: keyframes held at most (0: every one). A new keyframe beyond it evicts
-            the keyframe its view overlaps most (the most redundant view; the oldest where none
-            overlaps): this bounds the keyframes' memory on long sequences (images and semantic
+            the held keyframe whose view another keyframe covers best (the most redundant view,
+            judged by overlap_samples of its points; the oldest among equals, never the new
+            one): this bounds the keyframes' memory on long sequences (images and semantic
             targets on the map's device) and the overlap test's work, at max_keyframes x
             (16 + 8 with semantics) bytes per pixel.
         overlap_samples: pixels sampled for keyframe overlap.

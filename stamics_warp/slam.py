@@ -23,7 +23,7 @@ from stamics_warp.data import DatasetKind, LoadOptions, RGBDDataset, open_datase
 from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
-from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_to_evict, select_keyframes
+from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
 from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
@@ -324,6 +324,7 @@ def run_slam(
         return Keyframe(i, state.w2c[i], map_colours(rgb, state.exposures[i], cfg), depth, target)
 
     keyframes: list[Keyframe] = []
+    judged_points: dict[int, torch.Tensor] = {}  # per keyframe, the points eviction judges its view by (max_keyframes)
     window: dict[int, Keyframe] = {}  # frames of the open semantic window: the consistency iterations map them
     if state is not None:
         keyframes = [held_frame(i) for i in state.keyframe_ids]
@@ -437,7 +438,6 @@ def run_slam(
         current = Keyframe(i, w2c, rgb, depth, target)
         map_stats = {"loss": float("nan")}
         t_map = time.perf_counter()
-        overlaps = None  # the current frame's overlap with each keyframe, where computed
         if i % cfg.mapping.every == 0:
             overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
@@ -451,15 +451,18 @@ def run_slam(
         if target is not None:
             window[i] = current
         if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
-            if 0 < cfg.mapping.max_keyframes <= len(keyframes):
-                if overlaps is None:
-                    overlaps = keyframe_overlaps(depth, w2c, keyframes, K, cfg.mapping.overlap_samples, gen)
-                evicted = keyframes.pop(keyframe_to_evict(overlaps))
+            keyframes.append(current)
+            state.keyframe_ids.append(i)
+            if 0 < cfg.mapping.max_keyframes < len(keyframes):
+                for kf in keyframes:
+                    if kf.index not in judged_points:
+                        judged_points[kf.index] = keyframe_points(kf, K, cfg.mapping.overlap_samples)
+                evicted = keyframes.pop(keyframe_to_evict([judged_points[kf.index] for kf in keyframes],
+                                                          torch.stack([kf.w2c for kf in keyframes]), K))
+                del judged_points[evicted.index]
                 state.keyframe_ids.remove(evicted.index)
                 if semantics is not None and evicted.index not in window:
                     semantics.release(evicted.index)  # a frame of the open window is released when it closes
-            keyframes.append(current)
-            state.keyframe_ids.append(i)
         if semantics is not None:
             if i == n_frames - 1:
                 semantics.flush()  # the last, partial window

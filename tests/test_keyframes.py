@@ -80,10 +80,22 @@ def test_selection_takes_the_best_and_the_latest():
     assert select_keyframes(torch.zeros(0), 4) == []
 
 
-def test_eviction_takes_the_most_redundant_view_and_the_oldest_among_equals():
-    from stamics_warp.keyframes import keyframe_to_evict
+def test_eviction_drops_the_view_another_keyframe_covers_best():
+    """Two nearly identical views among distinct ones: one of the pair goes; the distinct views
+    and the new keyframe stay."""
+    from stamics_warp.keyframes import keyframe_points, keyframe_to_evict
 
-    assert keyframe_to_evict(torch.tensor([0.1, 0.8, 0.3, 0.8])) == 1
-    assert keyframe_to_evict(torch.zeros(4)) == 0  # no view overlaps: the oldest goes
-    with pytest.raises(ValueError, match="no keyframe"):
-        keyframe_to_evict(torch.zeros(0))
+    depth = torch.full((K.height, K.width), 2.0)
+    empty = torch.zeros(K.height, K.width, 3)
+    views = [yaw_pose(0.7), yaw_pose(0.0), yaw_pose(0.02), yaw_pose(-0.7)]  # the last is the new keyframe
+    kfs = [Keyframe(i, w2c, empty, depth) for i, w2c in enumerate(views)]
+    points = [keyframe_points(kf, K, 400) for kf in kfs]
+    poses = torch.stack(views)
+    assert keyframe_to_evict(points, poses, K) in (1, 2)
+    # the same points again for the same frame (a resumed run judges as the uninterrupted one)
+    torch.testing.assert_close(keyframe_points(kfs[2], K, 400), points[2], rtol=0, atol=0)
+    # nothing covered anywhere: the oldest goes, never the new one
+    apart = [torch.zeros(0, 3)] * 3
+    assert keyframe_to_evict(apart, poses[:3], K) == 0
+    with pytest.raises(ValueError, match="two keyframes"):
+        keyframe_to_evict(points[:1], poses[:1], K)

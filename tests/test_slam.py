@@ -372,8 +372,8 @@ def test_the_run_records_its_data_and_gravity_and_levels_its_map(small_scene, fu
 
 def test_keyframe_cap_bounds_the_keyframes_and_keeps_tracking(small_scene, tmp_path):
     """mapping.max_keyframes: a keyframe every frame, at most 3 held; the run still tracks, the
-    checkpoint holds 3 keyframes, the latest among them, and a resumed run ends where an
-    uninterrupted one does."""
+    checkpoint holds 3 keyframes, the latest among them, and a resumed run (which judges its
+    held keyframes again) ends where an uninterrupted one does."""
     cfg = small_config(small_scene, "mapping.keyframe_every=1", "mapping.max_keyframes=3")
     capped = run_slam(cfg, tmp_path / "capped", progress=False)
     held = torch.load(tmp_path / "capped" / "checkpoint.pt", weights_only=False)["keyframe_ids"]
