@@ -143,6 +143,33 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         return T_in, behind + w * val, behind_d + w * d, g_val, g_d, g_o, g_xy, g_s
 
     @wp.func(module=func_module)
+    def add_each_sum(
+        lane: int, g: int, want_appearance: int,
+        g_val: vecF, g_d: scalar, g_o: scalar, g_xy: vec2, g_s: vec2,
+        grad_xy: wp.array2d(dtype=scalar), grad_sigma: wp.array2d(dtype=scalar), grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array2d(dtype=scalar),
+    ):
+        """One butterfly sum per value, lane 0 adding them (on the CPU the sums are identities
+        and the one thread is lane 0)."""
+        g_d = lane_sum(g_d)
+        for c in range(2):
+            g_xy[c] = lane_sum(g_xy[c])
+            g_s[c] = lane_sum(g_s[c])
+        if want_appearance != 0:
+            g_o = lane_sum(g_o)
+            for ch in range(NUM_CHANNELS):
+                g_val[ch] = lane_sum(g_val[ch])
+        if lane == 0:
+            wp.atomic_add(grad_depth, g, g_d)
+            for c in range(2):
+                wp.atomic_add(grad_xy, g, c, g_xy[c])
+                wp.atomic_add(grad_sigma, g, c, g_s[c])
+            if want_appearance != 0:
+                wp.atomic_add(grad_opacity, g, g_o)
+                for ch in range(NUM_CHANNELS):
+                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
+
+    @wp.func(module=func_module)
     def write_pair_gradients(
         used: int, g: int, want_appearance: int,
         g_val: vecF, g_d: scalar, g_o: scalar, g_xy: vec2, g_s: vec2,
@@ -157,46 +184,15 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         instead of one lane adding 3 + C + 6. Every lane of the warp calls it together."""
         if lane_any(used) == 0:
             return
-        if lane_count() == 1:  # the CPU: one thread, plain additions
-            wp.atomic_add(grad_depth, g, g_d)
-            for c in range(2):
-                wp.atomic_add(grad_xy, g, c, g_xy[c])
-                wp.atomic_add(grad_sigma, g, c, g_s[c])
-            if want_appearance != 0:
-                wp.atomic_add(grad_opacity, g, g_o)
-                for ch in range(NUM_CHANNELS):
-                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
-            return
         lane = lane_index()
-        if want_appearance == 0:
-            # tracking's five values, one butterfly sum each: a reduce-scatter here took the
-            # kernel from 80 registers to 96, three 256-thread blocks per SM to two
-            g_d = lane_sum(g_d)
-            for c in range(2):
-                g_xy[c] = lane_sum(g_xy[c])
-                g_s[c] = lane_sum(g_s[c])
-            if lane == 0:
-                wp.atomic_add(grad_depth, g, g_d)
-                for c in range(2):
-                    wp.atomic_add(grad_xy, g, c, g_xy[c])
-                    wp.atomic_add(grad_sigma, g, c, g_s[c])
-            return
-        if wp.static(wide):  # more values than lanes: one butterfly sum per value, lane 0 adds them
-            g_d = lane_sum(g_d)
-            g_o = lane_sum(g_o)
-            for c in range(2):
-                g_xy[c] = lane_sum(g_xy[c])
-                g_s[c] = lane_sum(g_s[c])
-            for ch in range(NUM_CHANNELS):
-                g_val[ch] = lane_sum(g_val[ch])
-            if lane == 0:
-                wp.atomic_add(grad_depth, g, g_d)
-                wp.atomic_add(grad_opacity, g, g_o)
-                for c in range(2):
-                    wp.atomic_add(grad_xy, g, c, g_xy[c])
-                    wp.atomic_add(grad_sigma, g, c, g_s[c])
-                for ch in range(NUM_CHANNELS):
-                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
+        if wp.static(wide):  # more values than lanes
+            add_each_sum(lane, g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+        elif lane_count() == 1 or want_appearance == 0:
+            # the CPU, and tracking's five values (a reduce-scatter took that kernel from 80
+            # registers to 96, three 256-thread blocks per SM to two)
+            add_each_sum(lane, g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
         else:
             # lanes 0..K-1: colour + features, then depth, centre x/y, sigma x/y, opacity
             packed = vecP()

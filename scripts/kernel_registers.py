@@ -93,7 +93,7 @@ def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
     for c in channels:
         for form in forms:
             staged = form == "staged"
-            _, forward, backward = make_rasterize_kernels(c, 16, staged)
+            _, forward, _ = make_rasterize_kernels(c, 16, staged)
             out.append({"kernel": "forward", "values": c, "form": form, "features move geometry": "",
                         "registers": kernel_registers(forward, arch)})
             for feature_geometry in ([True, False] if c > 3 else [True]):
