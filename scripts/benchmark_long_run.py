@@ -9,6 +9,7 @@ the verdicts) and long_run.json.
     python scripts/benchmark_long_run.py --device cuda                         # office0, 2000 frames, 600x340
     python scripts/benchmark_long_run.py --frames 40 --width 150 --height 85 --device cpu --window 10
     python scripts/benchmark_long_run.py --device cuda --resume                # continue an interrupted run
+    python scripts/benchmark_long_run.py --report                              # the report of the frames run so far
 
 Flat: every window of frames after frame 0 within 1.5x of the first window's mean s/frame (frame
 0 runs the longer first-frame mapping). The scene is rendered once into --scene and reused while
@@ -42,6 +43,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--resume", action="store_true", help="continue the run in OUT/run")
     ap.add_argument("--overwrite", action="store_true", help="replace the run in OUT/run")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: write the report from OUT/run/checkpoint.pt (an unfinished run's frames so far)")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -66,6 +69,43 @@ def scene_for(args) -> Path:
                                 end=args.frames, progress=not args.no_progress)
 
 
+def write_report(out: Path, stats: list[dict], window: int, heading: str, metrics: dict | None) -> None:
+    """Print the summary and the table of windows; write long_run.md, long_run.json and long_run.png into ``out``.
+
+    ``metrics``: the finished run's metrics.json (None for an unfinished run: no ATE or PSNR yet,
+    the memory peaks are the frames' own).
+    """
+    from stamics_warp.atomic import write_image, write_text
+    from stamics_warp.eval.long_run import FLAT_RATIO, MEMORY_KEYS, frame_windows, is_flat, long_run_picture, windows_json, windows_table
+
+    rows = frame_windows(stats, window)
+    flat = is_flat(rows)
+    if metrics is not None:
+        peak = {k: metrics.get(k) for k in MEMORY_KEYS}
+    else:
+        peak = {k: (max(v) if (v := [s[k] for s in stats if s.get(k) is not None]) else None) for k in MEMORY_KEYS}
+    later = [s["frame_s"] for s in stats if s["frame"] > 0]
+    summary = [heading]
+    if metrics is not None:
+        summary.append(f"ATE RMSE {metrics.get('ate_rmse_cm', float('nan')):.3f} cm, PSNR {metrics.get('psnr_db', float('nan')):.2f} dB, "
+                       f"{metrics['seconds_per_frame']:.3f} s/frame")
+    elif later:
+        summary.append(f"{sum(later) / len(later):.3f} s/frame over frames 1-{stats[-1]['frame']} (no evaluation yet)")
+    summary += [
+        f"time per frame {'flat' if flat else 'NOT flat'}: the slowest window is "
+        f"{max((r.ratio for r in rows), default=1.0):.2f}x the first (bound {FLAT_RATIO}x)",
+        "peak memory (MiB): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
+        f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end" if rows else "",
+    ]
+    table = windows_table(rows)
+    print("\n".join(summary) + "\n\n" + table)
+    write_text(out / "long_run.md", "\n\n".join(["\n".join(f"- {s}" for s in summary if s), table]) + "\n")
+    write_text(out / "long_run.json", json.dumps({"flat": flat, "bound": FLAT_RATIO, "window": window, "frames": len(stats),
+                                                  "finished": metrics is not None, "peaks_mib": peak,
+                                                  "windows": windows_json(rows)}, indent=2))
+    write_image(out / "long_run.png", long_run_picture(stats, rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.frames < 2 or args.window < 1:
@@ -74,12 +114,21 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from stamics_warp.atomic import write_image, write_text
     from stamics_warp.config import ConfigError, load_config
-    from stamics_warp.eval.long_run import FLAT_RATIO, frame_windows, is_flat, long_run_picture, windows_json, windows_table
     from stamics_warp.run_folder import CHECKPOINT_NAME
     from stamics_warp.slam import SLAMDiverged, run_slam
 
+    ckpt = args.out / "run" / CHECKPOINT_NAME
+    if args.report:
+        if not ckpt.is_file():
+            print(f"error: --report: no checkpoint at {ckpt}", file=sys.stderr)
+            return 2
+        payload = torch.load(ckpt, weights_only=True)
+        frames = len(payload["stats"])
+        heading = (f"{frames} of {args.frames} frames run so far (checkpoint), config {payload['config'].get('name')}, "
+                   f"device {payload['config'].get('device')}")
+        write_report(args.out, payload["stats"], args.window, heading, metrics=None)
+        return 0
     try:
         scene = scene_for(args)
         overrides = [f"data.root={scene}", "data.kind=replica", *args.overrides]
@@ -89,26 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    stats = torch.load(args.out / "run" / CHECKPOINT_NAME, weights_only=True)["stats"]
-    rows = frame_windows(stats, args.window)
-    m = result.metrics
-    flat = is_flat(rows)
-    peak = {k: m.get(k) for k in ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib")}
-    summary = [
-        f"{len(stats)} frames of {scene} ({args.width}x{args.height}), config {args.cfg}, device {m.get('device', cfg.device)}",
-        f"ATE RMSE {m.get('ate_rmse_cm', float('nan')):.3f} cm, PSNR {m.get('psnr_db', float('nan')):.2f} dB, "
-        f"{m['seconds_per_frame']:.3f} s/frame",
-        f"time per frame {'flat' if flat else 'NOT flat'}: the slowest window is "
-        f"{max((r.ratio for r in rows), default=1.0):.2f}x the first (bound {FLAT_RATIO}x)",
-        "peak memory (MiB): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
-        f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end" if rows else "",
-    ]
-    table = windows_table(rows)
-    print("\n".join(summary) + "\n\n" + table)
-    write_text(args.out / "long_run.md", "\n\n".join(["\n".join(f"- {s}" for s in summary if s), table]) + "\n")
-    write_text(args.out / "long_run.json", json.dumps({"flat": flat, "bound": FLAT_RATIO, "window": args.window,
-                                                       "peaks_mib": peak, "windows": windows_json(rows)}, indent=2))
-    write_image(args.out / "long_run.png", long_run_picture(stats, rows))
+    stats = torch.load(ckpt, weights_only=True)["stats"]
+    heading = f"{len(stats)} frames of {scene} ({args.width}x{args.height}), config {args.cfg}, device {result.metrics.get('device', cfg.device)}"
+    write_report(args.out, stats, args.window, heading, metrics=result.metrics)
     return 0
 
 

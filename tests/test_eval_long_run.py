@@ -88,3 +88,12 @@ def test_benchmark_script_on_a_small_mesh(tmp_path, capsys):
         assert script.main([*args, "--overwrite"]) == 0  # the scene is reused, the run replaced
     assert script.main([*args[:1], str(tmp_path / "nope.ply"), *args[2:]]) == 2
     assert "nope.ply not found" in capsys.readouterr().err
+    # --report writes the report from the checkpoint alone: the frames so far, no evaluation
+    (tmp_path / "bench" / "long_run.json").unlink()
+    assert script.main(["--out", str(tmp_path / "bench"), "--frames", "2000", "--window", "1", "--report"]) == 0
+    report = json.loads((tmp_path / "bench" / "long_run.json").read_text())
+    assert report["frames"] == 3 and report["finished"] is False and [w["first"] for w in report["windows"]] == [1, 2]
+    assert report["peaks_mib"]["host_peak_rss_mib"] > 0
+    assert "3 of 2000 frames run so far" in capsys.readouterr().out
+    assert script.main(["--out", str(tmp_path / "elsewhere"), "--report"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
