@@ -16,6 +16,11 @@ mapping:
   first_frame_iters: 300
   window: 24
   scene_radius_divisor: 3.0
+semantics:
+  # The semantic term every 8th mapping iteration: +8.4% s/frame over geometry only on room0 (H100,
+  # 0.475 against 0.438), every 2nd +27%, with the same agreement with S_updated (0.960) and ATE
+  # (docs/benchmarks.md, 2026-12-22).
+  mapping_every: 8
 output:
   # SplaTAM's evaluation frames (its eval_every), for the splatam_* metrics
   splatam_eval_every: 5

@@ -94,7 +94,7 @@ def write_report(out: Path, stats: list[dict], window: int, heading: str, metric
     summary += [
         f"time per frame {'flat' if flat else 'NOT flat'}: the slowest window is "
         f"{max((r.ratio for r in rows), default=1.0):.2f}x the first (bound {FLAT_RATIO}x)",
-        "peak memory (MiB): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
+        "memory (MiB, the largest of the run): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
         f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end" if rows else "",
     ]
     table = windows_table(rows)

@@ -20,6 +20,18 @@ The first call runs eagerly (it allocates the buffers, Adam's state and the budg
 and is told so (``step(first=True)``: the place for host-side work such as input checks), the
 second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every
 call runs eagerly: the results are the same either way (tests/test_graphs.py).
+
+A loop ``close()``s its graphs when it ends, because a long run captures a few graphs per frame
+and each holds memory in two places that nothing else gives back:
+- torch's caching allocator keeps a destroyed graph's private pool cached until
+  ``torch.cuda.empty_cache()`` (or an out-of-memory in torch itself), out of Warp's reach
+  (``stamics_warp.memory.release_cached`` empties it when the device runs short);
+- Warp frees what a step allocated inside an external capture (the backward's gradient arrays,
+  the sort's scratch) only in deferred actions, which run in ``wp.synchronize*`` and at the end of
+  a capture of its own, never after torch's: ``close()`` synchronises through Warp.
+Without them, office0 (600x340) ran out of the H100's 80 GB at frame 280 (torch's cache), then,
+with the cache emptied, at frame 600 (46 GB of CUDA graph memory and 28 GB of Warp's pool never
+freed; the Warp synchronisation that frees them is not yet run on a GPU: docs/benchmarks.md).
 """
 from __future__ import annotations
 
@@ -74,6 +86,19 @@ class StepGraph:
             return
         self._graph.replay()
         self.replays += 1
+
+    def close(self) -> None:
+        """Destroy the graph now (an in-flight replay completes first), not when the garbage
+        collector gets to it; a later call runs eagerly again, then recaptures."""
+        had_graph = self._graph is not None
+        if had_graph:
+            self._graph.reset()
+        self._graph = None
+        self._warp_graph = None
+        self._calls = 0
+        if had_graph:
+            # runs Warp's deferred frees: the destroyed graph's allocations, frees made during captures
+            wp.synchronize_device(f"cuda:{self.device.index if self.device.index is not None else torch.cuda.current_device()}")
 
     def _capture(self) -> bool:
         torch_stream, warp_stream = _capture_stream(self.device)

@@ -335,6 +335,7 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
         with torch.no_grad():
             params["features"].copy_(late.apply(params["features"], params["means"], target))
         if tables.refresh():
+            with_semantics.close()
             with_semantics = StepGraph(semantic_step, device, enabled=replay)
         if loaded == len(frames) - 1:
             frame_ids.copy_(target_ids(frames[-1]))
@@ -360,6 +361,9 @@ def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, genera
             plain()
     if late_at == iters:
         take_late()
+    for graph in (plain, with_semantics):
+        if graph is not None:
+            graph.close()
     return params, last_loss
 
 

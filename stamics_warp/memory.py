@@ -1,12 +1,19 @@
 """Memory high-water marks of a run, in MiB: what metrics.json and each frame's stats report.
 
-Three figures, because a run's memory lives in three places:
+Three high-water marks, because a run's memory lives in three places:
 - ``torch_peak_mib``: the largest amount PyTorch's CUDA caching allocator held for tensors
   (``torch.cuda.max_memory_allocated``: the map, the optimiser's moments, the renders' outputs);
 - ``warp_mempool_peak_mib``: the high-water mark of Warp's CUDA memory pool
   (``wp.get_mempool_used_mem_high``: the rasterizer's sort keys, tile ranges, staged buffers);
 - ``host_peak_rss_mib``: the process's peak resident set on the host (``getrusage``), the one
   figure that means something on the CPU.
+and three figures of the device at the end of each frame, which say where the rest went:
+- ``device_used_mib``: the device's memory in use (total less free, ``cudaMemGetInfo``): what
+  nvidia-smi shows, every pool and the CUDA context included;
+- ``torch_reserved_mib``: what torch's caching allocator holds from the device, in use or cached
+  (the private pools of captured CUDA graphs included);
+- ``cuda_graph_mib``: the memory of CUDA graphs' allocation nodes (Warp's allocations inside a
+  captured step).
 The GPU figures are ``None`` on the CPU (and where Warp's mempool is off), the host's on Windows. All are peaks since the
 process started (torch's since :func:`reset_peaks`), so a resumed run reports its own part.
 """
@@ -22,7 +29,10 @@ except ImportError:  # Windows: no host figure
     resource = None
 
 MIB = 1024.0 * 1024.0
-KEYS = ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib")
+KEYS = ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib", "device_used_mib", "torch_reserved_mib",
+        "cuda_graph_mib")
+# release_cached gives torch's cached blocks back when less than this fraction of the device is free
+RELEASE_BELOW_FREE = 0.5
 
 
 def reset_peaks(device: torch.device | str) -> None:
@@ -41,23 +51,69 @@ def host_peak_rss_mib() -> float | None:
     return peak / MIB if sys.platform == "darwin" else peak / 1024.0
 
 
+def _ordinal(device: torch.device) -> int:
+    return device.index if device.index is not None else torch.cuda.current_device()
+
+
+def _graph_memory_mib(ordinal: int) -> float | None:
+    """CUDA graph allocation nodes' memory in use on the device (Warp's native call; None without it)."""
+    from warp._src.context import runtime  # noqa: PLC0415
+
+    get = getattr(getattr(runtime, "core", None), "wp_cuda_device_get_graph_mem_current", None)
+    return get(ordinal) / MIB if get is not None else None
+
+
 def memory_peaks(device: torch.device | str) -> dict[str, float | None]:
-    """The three high-water marks (see the module docstring) for a run on ``device``.
+    """The high-water marks and the device's figures now (see the module docstring) for a run on ``device``.
 
     Returns:
-        {"torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib"}: MiB, or None where the
-        figure does not exist on that device.
+        {"torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib", "device_used_mib",
+        "torch_reserved_mib", "cuda_graph_mib"}: MiB, or None where the figure does not exist on
+        that device.
     """
     device = torch.device(device)
-    torch_peak = warp_peak = None
+    figures: dict[str, float | None] = dict.fromkeys(KEYS)
+    figures["host_peak_rss_mib"] = host_peak_rss_mib()
     if device.type == "cuda":
-        torch_peak = torch.cuda.max_memory_allocated(device) / MIB
         import warp as wp
 
-        name = f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
-        if wp.is_mempool_enabled(name):
-            warp_peak = wp.get_mempool_used_mem_high(name) / MIB
-    return {"torch_peak_mib": torch_peak, "warp_mempool_peak_mib": warp_peak, "host_peak_rss_mib": host_peak_rss_mib()}
+        ordinal = _ordinal(device)
+        figures["torch_peak_mib"] = torch.cuda.max_memory_allocated(device) / MIB
+        figures["torch_reserved_mib"] = torch.cuda.memory_reserved(device) / MIB
+        free, total = torch.cuda.mem_get_info(device)
+        figures["device_used_mib"] = (total - free) / MIB
+        figures["cuda_graph_mib"] = _graph_memory_mib(ordinal)
+        if wp.is_mempool_enabled(f"cuda:{ordinal}"):
+            figures["warp_mempool_peak_mib"] = wp.get_mempool_used_mem_high(f"cuda:{ordinal}") / MIB
+    return figures
+
+
+def release_cached(device: torch.device | str, below_free: float = RELEASE_BELOW_FREE) -> bool:
+    """Run Warp's deferred frees; give torch's cached blocks back to the device when less than
+    ``below_free`` of it is free.
+
+    Warp allocates from the device, not from torch's cache, so the pools of destroyed CUDA graphs
+    that torch keeps cached (it frees them only on its own out-of-memory) starve Warp: office0 ran
+    out of an H100's 80 GB at frame 280 with torch using 1 GB. Called between frames (a sync
+    there costs nothing). Returns whether it released (never on the CPU).
+    """
+    device = torch.device(device)
+    if device.type != "cuda":
+        return False
+    import warp as wp
+
+    # Warp's deferred frees first (graphs destroyed since the last close report late; graphs.py)
+    wp.synchronize_device(f"cuda:{_ordinal(device)}")
+    free, total = torch.cuda.mem_get_info(device)
+    if free >= below_free * total:
+        return False
+    torch.cuda.empty_cache()
+    from warp._src.context import runtime  # noqa: PLC0415
+
+    trim = getattr(getattr(runtime, "core", None), "wp_cuda_device_graph_mem_trim", None)
+    if trim is not None:
+        trim(_ordinal(device))
+    return True
 
 
 def run_peaks(frame_stats: list[dict], device: torch.device | str) -> dict[str, float | None]:

@@ -25,7 +25,7 @@ from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
 from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
-from stamics_warp.memory import memory_peaks, reset_peaks
+from stamics_warp.memory import memory_peaks, release_cached, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
 from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, check_run_folder
@@ -479,6 +479,8 @@ def run_slam(
                             "tracking_s": t_track, "semantics_s": t_sem, "mapping_s": t_end - t_map, "frame_s": dt,
                             "gaussians": len(state.gmap), "added": added,
                             "mapping_loss": map_stats["loss"], **memory_peaks(device)})
+        # the frame's figures are read first: they show what the device held before the release
+        state.stats[-1]["cache_released"] = release_cached(device)
         if i == 0:
             state.stats[0]["startup_s"] = startup_s  # slam.warm_up, before frame 0
         state.next_frame = i + 1

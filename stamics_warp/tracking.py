@@ -304,6 +304,7 @@ def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig
             stop = early_stop(history, cfg)
             if stop is not None:
                 break
+    iteration.close()
     iterations, best_it = stop
     if best_it == 0:
         return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations,

@@ -21,7 +21,8 @@ def _stats(seconds, gaussians=None, memory=True):
     for i, s in enumerate(seconds):
         row = {"frame": i, "frame_s": s, "gaussians": gaussians[i] if gaussians else 100 + i}
         if memory:
-            row.update(torch_peak_mib=10.0 * i, warp_mempool_peak_mib=None, host_peak_rss_mib=500.0 + i)
+            row.update(torch_peak_mib=10.0 * i, warp_mempool_peak_mib=None, host_peak_rss_mib=500.0 + i,
+                       device_used_mib=1000.0 + 5.0 * i)
         rows.append(row)
     return rows
 
@@ -34,6 +35,7 @@ def test_windows_leave_frame_zero_out_and_compare_with_the_first():
     assert [r.ratio for r in rows] == [1.0, 1.0, 2.0]
     assert [r.gaussians for r in rows] == [102, 104, 105]
     assert rows[1].torch_peak_mib == 40.0 and rows[1].warp_mempool_peak_mib is None and rows[2].host_peak_rss_mib == 505.0
+    assert rows[1].device_used_mib == 1020.0 and rows[1].cuda_graph_mib is None  # the window's largest
     assert not is_flat(rows) and is_flat(rows[:2]) and is_flat(rows, bound=2.0)
     assert frame_windows(stats[:1]) == []
     with pytest.raises(ValueError, match="window must be >= 1"):

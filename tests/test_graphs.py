@@ -55,6 +55,78 @@ def test_step_graph_replays_torch_and_warp_work():
     assert torch.equal(x.cpu(), torch.full((1000,), 10.0))
 
 
+def test_a_closed_step_graph_starts_again_with_an_eager_first_call():
+    x = torch.zeros(4)
+    firsts = []
+    inner = _counting_step(x)
+
+    def step(first: bool):
+        firsts.append(first)
+        inner(first)
+
+    graph = graphs.StepGraph(step, torch.device("cpu"))
+    graph()
+    graph()
+    graph.close()
+    graph()
+    assert firsts == [True, False, True]
+    assert torch.equal(x, torch.full((4,), 6.0))
+
+
+@CUDA
+def test_a_closed_step_graph_gives_its_memory_back_and_replays_after_recapture():
+    x = torch.zeros(1 << 20, device="cuda")
+
+    def step(first: bool):
+        x.add_(torch.ones_like(x))  # a temporary from the capture's private pool
+
+    graph = graphs.StepGraph(step, x.device)
+    for _ in range(3):
+        graph()
+    graph.close()
+    torch.cuda.synchronize()
+    reserved = torch.cuda.memory_reserved()
+    torch.cuda.empty_cache()
+    assert torch.cuda.memory_reserved() < reserved  # the destroyed graph's pool went back
+    for _ in range(3):
+        graph()
+    assert graph.replays == 4  # 2 before the close; after it an eager call, then capture and replays again
+    assert torch.equal(x.cpu(), torch.full((1 << 20,), 6.0))
+
+
+@CUDA
+def test_graphs_captured_and_closed_over_and_over_do_not_hold_memory():
+    """The long-run leak: Warp arrays allocated inside a torch-driven capture and kept past it
+    (like gradients handed to the optimiser) were freed only in Warp's deferred actions, which
+    torch's synchronisation never runs; 600 frames of office0 left 46 GB of graph memory."""
+    from stamics_warp.memory import memory_peaks
+
+    wp.init()
+    n = 4 << 20  # 16 MiB of float32
+    kept = {}
+
+    def step(first: bool):
+        grad = wp.zeros(n, dtype=float, device="cuda:0")  # inside the capture after the first call
+        wp.launch(_add_one, dim=n, inputs=[grad], device="cuda:0")
+        kept["grad"] = grad  # outlives the capture, dropped by the next loop's first call
+
+    def loop():
+        graph = graphs.StepGraph(step, torch.device("cuda"))
+        for _ in range(3):
+            graph()
+        graph.close()
+
+    loop()
+    before = memory_peaks("cuda")
+    for _ in range(12):  # 12 loops x 16 MiB would show as 192 MiB
+        loop()
+    kept.clear()
+    wp.synchronize_device("cuda:0")
+    after = memory_peaks("cuda")
+    assert after["cuda_graph_mib"] - before["cuda_graph_mib"] < 40.0
+    assert after["device_used_mib"] - before["device_used_mib"] < 100.0
+
+
 @CUDA
 def test_a_step_that_syncs_falls_back_to_eager_with_a_warning():
     x = torch.zeros(4, device="cuda")

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from stamics_warp.memory import KEYS, memory_peaks, reset_peaks, run_peaks
+from stamics_warp.memory import KEYS, memory_peaks, release_cached, reset_peaks, run_peaks
 
 
 def _current_rss_mib() -> float:
@@ -18,8 +18,12 @@ def _current_rss_mib() -> float:
 def test_cpu_peaks_have_the_host_figure_only():
     peaks = memory_peaks("cpu")
     assert set(peaks) == set(KEYS)
-    assert peaks["torch_peak_mib"] is None and peaks["warp_mempool_peak_mib"] is None
+    assert all(peaks[k] is None for k in KEYS if k != "host_peak_rss_mib")
     assert peaks["host_peak_rss_mib"] > 0
+
+
+def test_release_cached_does_nothing_on_the_cpu():
+    assert release_cached("cpu", below_free=1.0) is False
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm")
@@ -52,4 +56,17 @@ def test_cuda_peaks_see_torch_and_warp_allocations():
     assert peaks["torch_peak_mib"] >= 256
     if wp.is_mempool_enabled("cuda:0"):
         assert peaks["warp_mempool_peak_mib"] >= 256
+    assert peaks["device_used_mib"] >= 512 and peaks["torch_reserved_mib"] >= 256
+    assert peaks["cuda_graph_mib"] is not None and peaks["cuda_graph_mib"] >= 0
     del block, arr
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_release_cached_gives_torch_cache_back_when_the_device_is_short():
+    block = torch.empty(256 * 2**20, dtype=torch.uint8, device="cuda")
+    del block  # cached by torch, not in use
+    cached = torch.cuda.memory_reserved()
+    assert release_cached("cuda", below_free=0.0) is False  # never short of "no memory free"
+    assert torch.cuda.memory_reserved() == cached
+    assert release_cached("cuda", below_free=1.0) is True  # always short
+    assert torch.cuda.memory_reserved() <= cached - 256 * 2**20

@@ -12,8 +12,9 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from stamics_warp.memory import KEYS as MEMORY_KEYS  # the per-frame memory figures
+
 FLAT_RATIO = 1.5  # the issue's bound: within 1.5x of the first window's mean
-MEMORY_KEYS = ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib")
 
 
 @dataclass
@@ -25,8 +26,9 @@ class FrameWindow:
         seconds_per_frame: mean wall time per frame.
         ratio: ``seconds_per_frame`` over the first window's.
         gaussians: the map's size after ``last``.
-        torch_peak_mib, warp_mempool_peak_mib, host_peak_rss_mib: the peaks reached by ``last``
-            (None where the run did not record them).
+        torch_peak_mib, warp_mempool_peak_mib, host_peak_rss_mib: the peaks reached by ``last``;
+        device_used_mib, torch_reserved_mib, cuda_graph_mib: the largest end-of-frame figures of
+            the window (all: None where the run did not record them; stamics_warp/memory.py).
     """
 
     first: int
@@ -37,6 +39,9 @@ class FrameWindow:
     torch_peak_mib: float | None
     warp_mempool_peak_mib: float | None
     host_peak_rss_mib: float | None
+    device_used_mib: float | None = None
+    torch_reserved_mib: float | None = None
+    cuda_graph_mib: float | None = None
 
 
 def frame_windows(stats: list[dict], window: int = 100) -> list[FrameWindow]:
@@ -73,11 +78,13 @@ def windows_table(rows: list[FrameWindow]) -> str:
     def mib(v):
         return "-" if v is None else f"{v:,.0f}"
 
-    lines = ["| frames | s/frame | vs first window | Gaussians | torch peak MiB | Warp mempool peak MiB | host peak RSS MiB |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| frames | s/frame | vs first window | Gaussians | torch peak MiB | Warp mempool peak MiB | host peak RSS MiB "
+             "| device used MiB | torch reserved MiB | CUDA graph MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.first}-{r.last} | {r.seconds_per_frame:.3f} | {r.ratio:.2f}x | {r.gaussians:,} | "
-                     f"{mib(r.torch_peak_mib)} | {mib(r.warp_mempool_peak_mib)} | {mib(r.host_peak_rss_mib)} |")
+                     f"{mib(r.torch_peak_mib)} | {mib(r.warp_mempool_peak_mib)} | {mib(r.host_peak_rss_mib)} | "
+                     f"{mib(r.device_used_mib)} | {mib(r.torch_reserved_mib)} | {mib(r.cuda_graph_mib)} |")
     return "\n".join(lines)
 
 
@@ -87,7 +94,8 @@ def windows_json(rows: list[FrameWindow]) -> list[dict]:
 
 
 _COLOURS = {"s/frame": (200, 90, 30), "bound": (60, 60, 220), "torch": (40, 150, 40), "warp": (200, 60, 160),
-            "host RSS": (120, 120, 120), "Gaussians": (30, 130, 200)}
+            "host RSS": (120, 120, 120), "Gaussians": (30, 130, 200), "device used": (0, 0, 0),
+            "torch reserved": (40, 200, 200)}
 
 
 def _panel(title: str, frames: np.ndarray, series: list[tuple[str, np.ndarray]], width: int, height: int,
@@ -132,7 +140,7 @@ def _panel(title: str, frames: np.ndarray, series: list[tuple[str, np.ndarray]],
 
 def long_run_picture(stats: list[dict], rows: list[FrameWindow], width: int = 960, panel_height: int = 200) -> np.ndarray:
     """Three panels against the frame index: seconds per frame (with the flatness bound over the
-    first window's mean), the memory peaks, the Gaussian count. Returns: [3 * panel_height, width, 3] BGR uint8."""
+    first window's mean), memory (the peaks and the device's end-of-frame figures), the Gaussian count. Returns: [3 * panel_height, width, 3] BGR uint8."""
     later = [s for s in stats if s["frame"] > 0]
     frames = np.array([s["frame"] for s in later], dtype=np.float64)
 
@@ -145,8 +153,9 @@ def long_run_picture(stats: list[dict], rows: list[FrameWindow], width: int = 96
         series.append(("bound", np.full_like(seconds, FLAT_RATIO * rows[0].seconds_per_frame)))
     panels = [
         _panel("time", frames, series, width, panel_height, "s"),
-        _panel("memory peaks", frames, [("torch", column("torch_peak_mib")), ("warp", column("warp_mempool_peak_mib")),
-                                        ("host RSS", column("host_peak_rss_mib"))], width, panel_height, "MiB"),
+        _panel("memory", frames, [("torch", column("torch_peak_mib")), ("warp", column("warp_mempool_peak_mib")),
+                                  ("host RSS", column("host_peak_rss_mib")), ("device used", column("device_used_mib")),
+                                  ("torch reserved", column("torch_reserved_mib"))], width, panel_height, "MiB"),
         _panel("map", frames, [("Gaussians", column("gaussians"))], width, panel_height, "count"),
     ]
     return np.concatenate(panels, axis=0)
