@@ -29,6 +29,11 @@ mapping:
   prune_opacity: 0.005
   prune_radius_factor: 0.1
   scene_radius_divisor: 3.0
+  # Long sequences: at most this many keyframes held and Gaussians in the map (0: no cap). Over
+  # the Gaussian budget, the map keeps the 90% (budget_fill) that contribute most to the held
+  # keyframes' views (docs/benchmarks.md, "Long runs").
+  max_keyframes: 0
+  max_gaussians: 0
 densify:
   silhouette_threshold: 0.5
   depth_error_factor: 50.0

@@ -6,7 +6,7 @@ Open3D is needed there), runs the SLAM loop on it into OUT/run, and writes besid
 long_run.png (three panels against the frame index), long_run.md (a table per window of frames and
 the verdicts) and long_run.json.
 
-    python scripts/benchmark_long_run.py --device cuda                         # office0, 2000 frames, 600x340
+    python scripts/benchmark_long_run.py --device cuda                         # office0, 2000 frames, 600x340, replica_long
     python scripts/benchmark_long_run.py --frames 40 --width 150 --height 85 --device cpu --window 10
     python scripts/benchmark_long_run.py --device cuda --resume                # continue an interrupted run
     python scripts/benchmark_long_run.py --report                              # the report of the frames run so far
@@ -36,7 +36,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--width", type=int, default=600)
     ap.add_argument("--height", type=int, default=340)
     ap.add_argument("--scene", type=Path, default=None, help="where the rendered scene goes (default outputs/scenes/<mesh>_<W>x<H>_<frames>)")
-    ap.add_argument("--cfg", default="replica", help="SLAM config (default: replica)")
+    ap.add_argument("--cfg", default="replica_long", help="SLAM config (default: replica_long, the keyframes and Gaussians capped)")
     ap.add_argument("--out", type=Path, default=Path("outputs/long_run"))
     ap.add_argument("--device", default=None, help="cpu, cuda or auto")
     ap.add_argument("--window", type=int, default=100, help="frames per row of the table")
@@ -69,11 +69,11 @@ def scene_for(args) -> Path:
                                 end=args.frames, progress=not args.no_progress)
 
 
-def write_report(out: Path, stats: list[dict], window: int, heading: str, metrics: dict | None) -> None:
+def write_report(out: Path, stats: list[dict], window: int, heading: str, metrics: dict | None, budget: int = 0) -> None:
     """Print the summary and the table of windows; write long_run.md, long_run.json and long_run.png into ``out``.
 
     ``metrics``: the finished run's metrics.json (None for an unfinished run: no ATE or PSNR yet,
-    the memory peaks are the frames' own).
+    the memory peaks are the frames' own); ``budget``: the run's mapping.max_gaussians (0: none).
     """
     from stamics_warp.atomic import write_image, write_text
     from stamics_warp.eval.long_run import FLAT_RATIO, MEMORY_KEYS, frame_windows, is_flat, long_run_picture, windows_json, windows_table
@@ -95,13 +95,17 @@ def write_report(out: Path, stats: list[dict], window: int, heading: str, metric
         f"time per frame {'flat' if flat else 'NOT flat'}: the slowest window is "
         f"{max((r.ratio for r in rows), default=1.0):.2f}x the first (bound {FLAT_RATIO}x)",
         "memory (MiB, the largest of the run): " + ", ".join(f"{k} {'-' if v is None else f'{v:,.0f}'}" for k, v in peak.items()),
-        f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end" if rows else "",
+        (f"Gaussians: {rows[0].gaussians:,} after frame {rows[0].last}, {rows[-1].gaussians:,} at the end, "
+         f"{max(s['gaussians'] for s in stats):,} at most; "
+         + (f"budget (mapping.max_gaussians) {budget:,}, {sum(s.get('over_budget_removed', 0) for s in stats):,} removed by it"
+            if budget else "no budget (mapping.max_gaussians 0)")) if rows else "",
     ]
     table = windows_table(rows)
     print("\n".join(summary) + "\n\n" + table)
     write_text(out / "long_run.md", "\n\n".join(["\n".join(f"- {s}" for s in summary if s), table]) + "\n")
     write_text(out / "long_run.json", json.dumps({"flat": flat, "bound": FLAT_RATIO, "window": window, "frames": len(stats),
                                                   "finished": metrics is not None, "peaks_mib": peak,
+                                                  "max_gaussians": budget,
                                                   "windows": windows_json(rows)}, indent=2))
     write_image(out / "long_run.png", long_run_picture(stats, rows))
 
@@ -127,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         frames = len(payload["stats"])
         heading = (f"{frames} of {args.frames} frames run so far (checkpoint), config {payload['config'].get('name')}, "
                    f"device {payload['config'].get('device')}")
-        write_report(args.out, payload["stats"], args.window, heading, metrics=None)
+        write_report(args.out, payload["stats"], args.window, heading, metrics=None,
+                     budget=int(payload["config"].get("mapping", {}).get("max_gaussians", 0)))
         return 0
     try:
         scene = scene_for(args)
@@ -140,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stats = torch.load(ckpt, weights_only=True)["stats"]
     heading = f"{len(stats)} frames of {scene} ({args.width}x{args.height}), config {args.cfg}, device {result.metrics.get('device', cfg.device)}"
-    write_report(args.out, stats, args.window, heading, metrics=result.metrics)
+    write_report(args.out, stats, args.window, heading, metrics=result.metrics, budget=cfg.mapping.max_gaussians)
     return 0
 
 

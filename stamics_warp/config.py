@@ -215,6 +215,14 @@ class MappingConfig:
         prune_opacity: Gaussians below this opacity are removed after mapping a frame.
         prune_radius_factor: Gaussians larger than this times the scene radius are removed.
         scene_radius_divisor: scene radius = max first-frame depth / this.
+        max_gaussians: the map's budget (0: none). When pruning leaves more, the map keeps the
+            budget_fill x max_gaussians Gaussians that contribute most to the views it is
+            optimised for (the held keyframes and the current frame; ``mapping.map_budget``):
+            this bounds the map's memory and its per-frame work on long sequences. Each enforcement
+            renders every held keyframe once: cap them too (max_keyframes; replica_long.yaml).
+        budget_fill: the fraction of max_gaussians kept when the budget is enforced: the room
+            left is the next frames' densification, so the contribution renders (one forward
+            and backward per held keyframe) run every few frames rather than every frame.
     """
 
     iters: int = 60
@@ -236,9 +244,11 @@ class MappingConfig:
     prune_opacity: float = 0.005
     prune_radius_factor: float = 0.1
     scene_radius_divisor: float = 3.0
+    max_gaussians: int = 0
+    budget_fill: float = 0.9
 
     def __post_init__(self):
-        for name in ("iters", "first_frame_iters", "window", "max_keyframes"):
+        for name in ("iters", "first_frame_iters", "window", "max_keyframes", "max_gaussians"):
             _check_at_least(name, getattr(self, name), 0)
         if self.max_keyframes == 1:
             raise ValueError("max_keyframes must be 0 (every keyframe) or at least 2 (the latest and one other), got 1")
@@ -249,6 +259,8 @@ class MappingConfig:
             _check_finite_nonnegative(name, getattr(self, name))
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ValueError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
+        if not 0.0 < self.budget_fill <= 1.0:
+            raise ValueError(f"budget_fill must be in (0, 1], got {self.budget_fill}")
         for name in ("prune_radius_factor", "scene_radius_divisor"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")

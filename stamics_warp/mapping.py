@@ -374,5 +374,56 @@ def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[G
     return (gmap.select(keep) if removed else gmap), removed
 
 
+def contributions(gmap: GaussianMap, views: list[torch.Tensor], intrinsics: Intrinsics,
+                  settings: RenderSettings) -> torch.Tensor:
+    """Each Gaussian's largest contribution to one of the views, in pixels.
+
+    A Gaussian's contribution to a view is sum_p w_i(p), its compositing weights
+    w_i(p) = alpha_i(p) prod_j<i (1 - alpha_j(p)) summed over the view's pixels (0 off screen,
+    behind opaque surfaces and beyond the kernels' transmittance cut-off; the contributions of a
+    view sum to its silhouette's sum). Since C(p) = sum_i c_i w_i(p) with w free of c, it is
+    exactly the gradient of the view's summed first colour channel with respect to c_i: one
+    forward and backward of the rasterizer per view, and no kernel of its own.
+
+    Args:
+        gmap: the map (N Gaussians).
+        views: [4, 4] world-to-camera poses.
+    Returns:
+        [N] float32 on the map's device, the largest contribution over the views.
+    """
+    best = torch.zeros(len(gmap), device=gmap.device)
+    if len(gmap) == 0:
+        return best
+    means, log_radii, opacity_logits = gmap.means.detach(), gmap.log_radii.detach(), gmap.opacity_logits.detach()
+    for w2c in views:
+        colors = torch.zeros_like(gmap.colors, requires_grad=True)  # [N, 3]: only their gradient is read
+        with torch.enable_grad():
+            out = render(means, log_radii, opacity_logits, colors, None, w2c.detach(), intrinsics, settings)
+            (weights,) = torch.autograd.grad(out.color[..., 0].sum(), colors)
+        best = torch.maximum(best, weights[:, 0])
+    return best
+
+
+def map_budget(gmap: GaussianMap, cfg: MappingConfig, views: list[torch.Tensor], intrinsics: Intrinsics,
+               settings: RenderSettings) -> tuple[GaussianMap, int]:
+    """The map within ``cfg.max_gaussians``: over it, the budget_fill x max_gaussians Gaussians of
+    the largest ``contributions`` to ``views`` (ties: the older Gaussian) are kept.
+
+    What it removes first: Gaussians no view sees (occluded, off every view, transparent), then
+    those that cover the least of any one view. Densification fills what a view then misses.
+
+    Returns:
+        (map, number removed)
+    """
+    if cfg.max_gaussians == 0 or len(gmap) <= cfg.max_gaussians:
+        return gmap, 0
+    kept = max(1, int(cfg.budget_fill * cfg.max_gaussians))
+    score = contributions(gmap, views, intrinsics, settings)  # [N]
+    order = torch.argsort(score, descending=True, stable=True)
+    keep = torch.zeros(len(gmap), dtype=torch.bool, device=gmap.device)
+    keep[order[:kept]] = True
+    return gmap.select(keep), len(gmap) - kept
+
+
 def map_is_finite(gmap: GaussianMap) -> bool:
     return all(bool(torch.isfinite(getattr(gmap, n)).all()) for n in PARAM_NAMES)

@@ -24,7 +24,7 @@ from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
-from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_frames, map_is_finite, prune
+from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_budget, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, release_cached, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
@@ -467,17 +467,21 @@ def run_slam(
             if i == n_frames - 1:
                 semantics.flush()  # the last, partial window
             consistency_pass()
+        over_budget = 0
         if i % cfg.mapping.every == 0:
             state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
+            # the budget keeps what the held keyframes and this frame see (current may be a keyframe)
+            views = {kf.index: kf.w2c for kf in [*keyframes, current]}
+            state.gmap, over_budget = map_budget(state.gmap, cfg.mapping, list(views.values()), K, settings)
             if not map_is_finite(state.gmap):
                 raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")
         t_end = time.perf_counter()
         dt = t_end - t0
-        # mapping_s covers keyframe selection, map_frames (and the consistency iterations) and
-        # pruning (map_frames ends with a host read of its loss, so the time includes the GPU's work)
+        # mapping_s covers keyframe selection, map_frames (and the consistency iterations), pruning
+        # and the Gaussian budget (map_frames ends with a host read of its loss, so the time includes the GPU's work)
         state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
                             "tracking_s": t_track, "semantics_s": t_sem, "mapping_s": t_end - t_map, "frame_s": dt,
-                            "gaussians": len(state.gmap), "added": added,
+                            "gaussians": len(state.gmap), "added": added, "over_budget_removed": over_budget,
                             "mapping_loss": map_stats["loss"], **memory_peaks(device)})
         # the frame's figures are read first: they show what the device held before the release
         state.stats[-1]["cache_released"] = release_cached(device)

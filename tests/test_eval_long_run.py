@@ -19,7 +19,8 @@ from layouts import write_binary_ply  # noqa: E402
 def _stats(seconds, gaussians=None, memory=True):
     rows = []
     for i, s in enumerate(seconds):
-        row = {"frame": i, "frame_s": s, "gaussians": gaussians[i] if gaussians else 100 + i}
+        row = {"frame": i, "frame_s": s, "gaussians": gaussians[i] if gaussians else 100 + i,
+               "tracking_s": 0.25 * s, "mapping_s": 0.5 * s, "tracking_iters": 10 + i}
         if memory:
             row.update(torch_peak_mib=10.0 * i, warp_mempool_peak_mib=None, host_peak_rss_mib=500.0 + i,
                        device_used_mib=1000.0 + 5.0 * i)
@@ -41,7 +42,10 @@ def test_windows_leave_frame_zero_out_and_compare_with_the_first():
     with pytest.raises(ValueError, match="window must be >= 1"):
         frame_windows(stats, 0)
     table = windows_table(rows)
-    assert "| 5-5 | 4.000 | 2.00x | 105 | 50 | - | 505 |" in table
+    # the parts of the time: means over the window (semantics_s not recorded here)
+    assert rows[0].tracking_s == 0.5 and rows[0].mapping_s == 1.0 and rows[0].tracking_iters == 11.5
+    assert rows[0].semantics_s is None
+    assert "| 5-5 | 4.000 | 2.00x | 1.000 | 2.000 | - | 15.0 | 105 | 50 | - | 505 |" in table
 
 
 def test_picture_has_three_panels_and_copes_with_missing_memory():
@@ -75,7 +79,9 @@ def test_benchmark_script_on_a_small_mesh(tmp_path, capsys):
     args = ["--mesh", str(mesh), "--traj", str(traj), "--frames", "3", "--width", "32", "--height", "24",
             "--scene", str(tmp_path / "scene"), "--out", str(tmp_path / "bench"), "--device", "cpu", "--window", "1",
             "--no-progress", "--set", "semantics.enabled=false", "--set", "tracking.iters=3", "--set", "mapping.iters=3",
-            "--set", "mapping.first_frame_iters=3", "--set", "output.export_usd=false", "--set", "output.export_ply=false"]
+            "--set", "mapping.first_frame_iters=3", "--set", "output.export_usd=false", "--set", "output.export_ply=false",
+            # at 32x24 a pixel's Gaussian is wider than a tenth of this small room: keep them (a map of 768)
+            "--set", "mapping.prune_radius_factor=1"]
     with pytest.warns(UserWarning, match="LPIPS needs images of at least 31x31"):  # 32x24: LPIPS null, the run kept
         assert script.main(args) == 0
     report = json.loads((tmp_path / "bench" / "long_run.json").read_text())
@@ -86,8 +92,12 @@ def test_benchmark_script_on_a_small_mesh(tmp_path, capsys):
     capsys.readouterr()
     assert script.main(args) == 2  # the run is there: --resume or --overwrite
     assert "--resume" in capsys.readouterr().err
-    with pytest.warns(UserWarning, match="LPIPS"):
-        assert script.main([*args, "--overwrite"]) == 0  # the scene is reused, the run replaced
+    assert report["max_gaussians"] == 600_000 and max(w["gaussians"] for w in report["windows"]) == 768  # replica_long
+    with pytest.warns(UserWarning, match="LPIPS"):  # the scene is reused, the run replaced (with a budget)
+        assert script.main([*args, "--overwrite", "--set", "mapping.max_gaussians=600"]) == 0
+    report = json.loads((tmp_path / "bench" / "long_run.json").read_text())
+    assert report["max_gaussians"] == 600 and max(w["gaussians"] for w in report["windows"]) <= 600
+    assert "budget (mapping.max_gaussians) 600" in capsys.readouterr().out
     assert script.main([*args[:1], str(tmp_path / "nope.ply"), *args[2:]]) == 2
     assert "nope.ply not found" in capsys.readouterr().err
     # --report writes the report from the checkpoint alone: the frames so far, no evaluation

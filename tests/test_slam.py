@@ -385,6 +385,27 @@ def test_keyframe_cap_bounds_the_keyframes_and_keeps_tracking(small_scene, tmp_p
     assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["keyframe_ids"] == held
 
 
+def test_gaussian_budget_bounds_the_map_and_keeps_tracking(small_scene, full_run, tmp_path):
+    """mapping.max_gaussians below the first frame's map (6,912): no frame ends over it, the run
+    still tracks and maps within the full run's bounds, and a resumed run ends where an
+    uninterrupted one does."""
+    budget = 7000  # the full run ends at 7,551
+    cfg = small_config(small_scene, f"mapping.max_gaussians={budget}")
+    capped = run_slam(cfg, tmp_path / "capped", progress=False)
+    stats = torch.load(tmp_path / "capped" / "checkpoint.pt", weights_only=True)["stats"]
+    assert max(s["gaussians"] for s in stats) <= budget
+    assert sum(s["over_budget_removed"] for s in stats) > 0
+    assert len(capped.gmap) < len(full_run.gmap)
+    # measured: ATE 0.185 cm, PSNR 33.8 dB, depth L1 1.45 cm (full run: 0.180, 34.1, 1.11)
+    assert capped.metrics["ate_rmse_cm"] < 0.25, capped.metrics
+    assert capped.metrics["psnr_db"] > full_run.metrics["psnr_db"] - 1.0, capped.metrics
+    assert capped.metrics["depth_l1_cm"] < 2.0, capped.metrics
+    run_slam(cfg, tmp_path / "resumed", progress=False, stop_after=3)
+    resumed = run_slam(cfg, tmp_path / "resumed", progress=False, resume=True)
+    np.testing.assert_allclose(resumed.est_c2w, capped.est_c2w, atol=1e-6)
+    assert len(resumed.gmap) == len(capped.gmap)
+
+
 @pytest.mark.parametrize("value, message", [("1", "at least 2"), ("-1", "max_keyframes")])
 def test_keyframe_cap_rejects_bad_values(value, message):
     with pytest.raises(ValueError, match=message):

@@ -29,6 +29,9 @@ class FrameWindow:
         torch_peak_mib, warp_mempool_peak_mib, host_peak_rss_mib: the peaks reached by ``last``;
         device_used_mib, torch_reserved_mib, cuda_graph_mib: the largest end-of-frame figures of
             the window (all: None where the run did not record them; stamics_warp/memory.py).
+        tracking_s, mapping_s, semantics_s: the parts of ``seconds_per_frame`` (means; the rest
+            is densification and the frame's reads), which say what grows when the time does.
+        tracking_iters: mean tracking iterations per frame (early stopping).
     """
 
     first: int
@@ -42,6 +45,13 @@ class FrameWindow:
     device_used_mib: float | None = None
     torch_reserved_mib: float | None = None
     cuda_graph_mib: float | None = None
+    tracking_s: float | None = None
+    mapping_s: float | None = None
+    semantics_s: float | None = None
+    tracking_iters: float | None = None
+
+
+PARTS = ("tracking_s", "mapping_s", "semantics_s", "tracking_iters")  # per-frame stats averaged per window
 
 
 def frame_windows(stats: list[dict], window: int = 100) -> list[FrameWindow]:
@@ -63,8 +73,10 @@ def frame_windows(stats: list[dict], window: int = 100) -> list[FrameWindow]:
         mean = float(np.mean([s["frame_s"] for s in chunk]))
         peaks = {key: (max(v) if (v := [s[key] for s in chunk if s.get(key) is not None]) else None)
                  for key in MEMORY_KEYS}
+        parts = {key: (float(np.mean(v)) if (v := [s[key] for s in chunk if s.get(key) is not None]) else None)
+                 for key in PARTS}
         rows.append(FrameWindow(chunk[0]["frame"], chunk[-1]["frame"], mean, mean / rows[0].seconds_per_frame
-                                if rows else 1.0, int(chunk[-1]["gaussians"]), **peaks))
+                                if rows else 1.0, int(chunk[-1]["gaussians"]), **peaks, **parts))
     return rows
 
 
@@ -78,11 +90,16 @@ def windows_table(rows: list[FrameWindow]) -> str:
     def mib(v):
         return "-" if v is None else f"{v:,.0f}"
 
-    lines = ["| frames | s/frame | vs first window | Gaussians | torch peak MiB | Warp mempool peak MiB | host peak RSS MiB "
-             "| device used MiB | torch reserved MiB | CUDA graph MiB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    def sec(v, digits=3):
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    lines = ["| frames | s/frame | vs first window | tracking s | mapping s | semantics s | tracking iters | Gaussians "
+             "| torch peak MiB | Warp mempool peak MiB | host peak RSS MiB | device used MiB | torch reserved MiB "
+             "| CUDA graph MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.first}-{r.last} | {r.seconds_per_frame:.3f} | {r.ratio:.2f}x | {r.gaussians:,} | "
+        lines.append(f"| {r.first}-{r.last} | {r.seconds_per_frame:.3f} | {r.ratio:.2f}x | {sec(r.tracking_s)} | "
+                     f"{sec(r.mapping_s)} | {sec(r.semantics_s)} | {sec(r.tracking_iters, 1)} | {r.gaussians:,} | "
                      f"{mib(r.torch_peak_mib)} | {mib(r.warp_mempool_peak_mib)} | {mib(r.host_peak_rss_mib)} | "
                      f"{mib(r.device_used_mib)} | {mib(r.torch_reserved_mib)} | {mib(r.cuda_graph_mib)} |")
     return "\n".join(lines)
@@ -95,7 +112,7 @@ def windows_json(rows: list[FrameWindow]) -> list[dict]:
 
 _COLOURS = {"s/frame": (200, 90, 30), "bound": (60, 60, 220), "torch": (40, 150, 40), "warp": (200, 60, 160),
             "host RSS": (120, 120, 120), "Gaussians": (30, 130, 200), "device used": (0, 0, 0),
-            "torch reserved": (40, 200, 200)}
+            "torch reserved": (40, 200, 200), "tracking": (30, 160, 90), "mapping": (150, 40, 150)}
 
 
 def _panel(title: str, frames: np.ndarray, series: list[tuple[str, np.ndarray]], width: int, height: int,
@@ -139,8 +156,8 @@ def _panel(title: str, frames: np.ndarray, series: list[tuple[str, np.ndarray]],
 
 
 def long_run_picture(stats: list[dict], rows: list[FrameWindow], width: int = 960, panel_height: int = 200) -> np.ndarray:
-    """Three panels against the frame index: seconds per frame (with the flatness bound over the
-    first window's mean), memory (the peaks and the device's end-of-frame figures), the Gaussian count. Returns: [3 * panel_height, width, 3] BGR uint8."""
+    """Three panels against the frame index: seconds per frame (with its tracking and mapping
+    parts and the flatness bound over the first window's mean), memory (the peaks and the device's end-of-frame figures), the Gaussian count. Returns: [3 * panel_height, width, 3] BGR uint8."""
     later = [s for s in stats if s["frame"] > 0]
     frames = np.array([s["frame"] for s in later], dtype=np.float64)
 
@@ -148,7 +165,7 @@ def long_run_picture(stats: list[dict], rows: list[FrameWindow], width: int = 96
         return np.array([np.nan if s.get(key) is None else float(s[key]) for s in later], dtype=np.float64)
 
     seconds = column("frame_s")
-    series = [("s/frame", seconds)]
+    series = [("s/frame", seconds), ("tracking", column("tracking_s")), ("mapping", column("mapping_s"))]
     if rows:
         series.append(("bound", np.full_like(seconds, FLAT_RATIO * rows[0].seconds_per_frame)))
     panels = [
