@@ -42,6 +42,8 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
+from stamics_warp.render import warp_device
+
 
 def can_replay(settings, budget) -> bool:
     """Whether a loop that renders with ``settings`` (RenderSettings) and ``budget``
@@ -98,7 +100,7 @@ class StepGraph:
         self._calls = 0
         if had_graph:
             # runs Warp's deferred frees: the destroyed graph's allocations, frees made during captures
-            wp.synchronize_device(f"cuda:{self.device.index if self.device.index is not None else torch.cuda.current_device()}")
+            wp.synchronize_device(warp_device(self.device))
 
     def _capture(self) -> bool:
         torch_stream, warp_stream = _capture_stream(self.device)

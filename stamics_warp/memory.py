@@ -51,15 +51,16 @@ def host_peak_rss_mib() -> float | None:
     return peak / MIB if sys.platform == "darwin" else peak / 1024.0
 
 
-def _ordinal(device: torch.device) -> int:
-    return device.index if device.index is not None else torch.cuda.current_device()
+def _warp_native(name: str):
+    """One of Warp's native functions (CUDA graph memory), or None in a Warp without it."""
+    from warp._src.context import runtime  # noqa: PLC0415
+
+    return getattr(getattr(runtime, "core", None), name, None)
 
 
 def _graph_memory_mib(ordinal: int) -> float | None:
-    """CUDA graph allocation nodes' memory in use on the device (Warp's native call; None without it)."""
-    from warp._src.context import runtime  # noqa: PLC0415
-
-    get = getattr(getattr(runtime, "core", None), "wp_cuda_device_get_graph_mem_current", None)
+    """CUDA graph allocation nodes' memory in use on the device (None without Warp's native call)."""
+    get = _warp_native("wp_cuda_device_get_graph_mem_current")
     return get(ordinal) / MIB if get is not None else None
 
 
@@ -77,14 +78,17 @@ def memory_peaks(device: torch.device | str) -> dict[str, float | None]:
     if device.type == "cuda":
         import warp as wp
 
-        ordinal = _ordinal(device)
+        from stamics_warp.render import warp_device
+
+        name = warp_device(device)
+        ordinal = wp.get_device(name).ordinal
         figures["torch_peak_mib"] = torch.cuda.max_memory_allocated(device) / MIB
         figures["torch_reserved_mib"] = torch.cuda.memory_reserved(device) / MIB
         free, total = torch.cuda.mem_get_info(device)
         figures["device_used_mib"] = (total - free) / MIB
         figures["cuda_graph_mib"] = _graph_memory_mib(ordinal)
-        if wp.is_mempool_enabled(f"cuda:{ordinal}"):
-            figures["warp_mempool_peak_mib"] = wp.get_mempool_used_mem_high(f"cuda:{ordinal}") / MIB
+        if wp.is_mempool_enabled(name):
+            figures["warp_mempool_peak_mib"] = wp.get_mempool_used_mem_high(name) / MIB
     return figures
 
 
@@ -102,17 +106,18 @@ def release_cached(device: torch.device | str, below_free: float = RELEASE_BELOW
         return False
     import warp as wp
 
+    from stamics_warp.render import warp_device
+
+    name = warp_device(device)
     # Warp's deferred frees first (graphs destroyed since the last close report late; graphs.py)
-    wp.synchronize_device(f"cuda:{_ordinal(device)}")
+    wp.synchronize_device(name)
     free, total = torch.cuda.mem_get_info(device)
     if free >= below_free * total:
         return False
     torch.cuda.empty_cache()
-    from warp._src.context import runtime  # noqa: PLC0415
-
-    trim = getattr(getattr(runtime, "core", None), "wp_cuda_device_graph_mem_trim", None)
+    trim = _warp_native("wp_cuda_device_graph_mem_trim")
     if trim is not None:
-        trim(_ordinal(device))
+        trim(wp.get_device(name).ordinal)
     return True
 
 
