@@ -6,8 +6,10 @@ name: replica_long
 mapping:
   # the keyframes held: 100 x 24 bytes a pixel (600x340: 0.5 GB on the device)
   max_keyframes: 100
-  # the Gaussians: 477k after office0's first 100 frames at 600x340, 1.19M after 600 without a
-  # budget (H100, docs/benchmarks.md); over it the map keeps the 90% its held keyframes see most
-  max_gaussians: 600000
+  # the Gaussians: office0 at 600x340 has 478k after 100 frames and 1.19M after 600 without a
+  # budget; over it the map keeps the 90% its held keyframes see most. H100, 2000 frames: at
+  # 600k the slowest 100 frames took 1.78x the first 100's time, at 400k 1.45x (through frame
+  # 1559, 0.25 s/frame; docs/benchmarks.md, 2026-12-22)
+  max_gaussians: 400000
 output:
   checkpoint_every: 20

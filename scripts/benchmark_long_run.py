@@ -76,7 +76,8 @@ def write_report(out: Path, stats: list[dict], window: int, heading: str, metric
     the memory peaks are the frames' own); ``budget``: the run's mapping.max_gaussians (0: none).
     """
     from stamics_warp.atomic import write_image, write_text
-    from stamics_warp.eval.long_run import FLAT_RATIO, MEMORY_KEYS, frame_windows, is_flat, long_run_picture, windows_json, windows_table
+    from stamics_warp.eval.long_run import (FLAT_RATIO, MEMORY_KEYS, frame_windows, is_flat, long_run_picture, per_frame_json,
+                                           windows_json, windows_table)
 
     rows = frame_windows(stats, window)
     flat = is_flat(rows)
@@ -106,7 +107,8 @@ def write_report(out: Path, stats: list[dict], window: int, heading: str, metric
     write_text(out / "long_run.json", json.dumps({"flat": flat, "bound": FLAT_RATIO, "window": window, "frames": len(stats),
                                                   "finished": metrics is not None, "peaks_mib": peak,
                                                   "max_gaussians": budget,
-                                                  "windows": windows_json(rows)}, indent=2))
+                                                  "windows": windows_json(rows), "per_frame": per_frame_json(stats)},
+                                                 indent=2))
     write_image(out / "long_run.png", long_run_picture(stats, rows))
 
 

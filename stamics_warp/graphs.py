@@ -25,13 +25,15 @@ A loop ``close()``s its graphs when it ends, because a long run captures a few g
 and each holds memory in two places that nothing else gives back:
 - torch's caching allocator keeps a destroyed graph's private pool cached until
   ``torch.cuda.empty_cache()`` (or an out-of-memory in torch itself), out of Warp's reach
-  (``stamics_warp.memory.release_cached`` empties it when the device runs short);
+  (``stamics_warp.memory.release_cached`` empties it between frames once it holds 2 GiB unused or the
+  device runs short);
 - Warp frees what a step allocated inside an external capture (the backward's gradient arrays,
   the sort's scratch) only in deferred actions, which run in ``wp.synchronize*`` and at the end of
   a capture of its own, never after torch's: ``close()`` synchronises through Warp.
 Without them, office0 (600x340) ran out of the H100's 80 GB at frame 280 (torch's cache), then,
 with the cache emptied, at frame 600 (46 GB of CUDA graph memory and 28 GB of Warp's pool never
-freed; the Warp synchronisation that frees them is not yet run on a GPU: docs/benchmarks.md).
+freed). With the Warp synchronisation all 2000 frames ran, CUDA graph memory at most 160 MiB and
+Warp's pool at most 268 MiB (H100, docs/benchmarks.md).
 """
 from __future__ import annotations
 

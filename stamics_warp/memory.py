@@ -31,8 +31,12 @@ except ImportError:  # Windows: no host figure
 MIB = 1024.0 * 1024.0
 KEYS = ("torch_peak_mib", "warp_mempool_peak_mib", "host_peak_rss_mib", "device_used_mib", "torch_reserved_mib",
         "cuda_graph_mib")
-# release_cached gives torch's cached blocks back when less than this fraction of the device is free
+# release_cached gives torch's cached blocks back when less than this fraction of the device is free,
 RELEASE_BELOW_FREE = 0.5
+# or when torch caches more than this unused (MiB): the captured steps' private pools come to about
+# 220 MB a frame at 600x340, so the half-free rule alone let torch's cache climb to 40 GB on an
+# H100 before each release (office0, docs/benchmarks.md); this caps it on any card
+RELEASE_ABOVE_CACHED_MIB = 2048.0
 
 
 def reset_peaks(device: torch.device | str) -> None:
@@ -92,9 +96,17 @@ def memory_peaks(device: torch.device | str) -> dict[str, float | None]:
     return figures
 
 
-def release_cached(device: torch.device | str, below_free: float = RELEASE_BELOW_FREE) -> bool:
+def should_release(free: int, total: int, reserved: int, allocated: int, below_free: float = RELEASE_BELOW_FREE,
+                   above_cached_mib: float = RELEASE_ABOVE_CACHED_MIB) -> bool:
+    """Whether to empty torch's cache: less than ``below_free`` of the device free, or more than
+    ``above_cached_mib`` reserved by torch and not in use (all sizes in bytes)."""
+    return free < below_free * total or reserved - allocated > above_cached_mib * MIB
+
+
+def release_cached(device: torch.device | str, below_free: float = RELEASE_BELOW_FREE,
+                   above_cached_mib: float = RELEASE_ABOVE_CACHED_MIB) -> bool:
     """Run Warp's deferred frees; give torch's cached blocks back to the device when less than
-    ``below_free`` of it is free.
+    ``below_free`` of it is free or torch caches more than ``above_cached_mib`` unused (should_release).
 
     Warp allocates from the device, not from torch's cache, so the pools of destroyed CUDA graphs
     that torch keeps cached (it frees them only on its own out-of-memory) starve Warp: office0 ran
@@ -112,7 +124,8 @@ def release_cached(device: torch.device | str, below_free: float = RELEASE_BELOW
     # Warp's deferred frees first (graphs destroyed since the last close report late; graphs.py)
     wp.synchronize_device(name)
     free, total = torch.cuda.mem_get_info(device)
-    if free >= below_free * total:
+    if not should_release(free, total, torch.cuda.memory_reserved(device), torch.cuda.memory_allocated(device),
+                          below_free, above_cached_mib):
         return False
     torch.cuda.empty_cache()
     trim = _warp_native("wp_cuda_device_graph_mem_trim")

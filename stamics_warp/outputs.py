@@ -27,7 +27,7 @@ from stamics_warp.run_folder import (
     TRAJECTORY_PICTURE, render_name,
 )
 from stamics_warp.semantics.codes import InstanceCodes
-from stamics_warp.semantics.map_semantics import decode_render, read_targets
+from stamics_warp.semantics.map_semantics import compact_ids, decode_render, read_targets
 from stamics_warp.semantics.metrics import evaluate_sequence
 from stamics_warp.semantics.visualize import colourise, make_strip, save_strip
 
@@ -88,7 +88,7 @@ def evaluate_rendering(
         inst, cls = gmap.instance_ids.detach().cpu(), gmap.class_ids.detach().cpu()
         keep = (inst > 0) & (cls >= 0)
         instance_class = dict(zip(inst[keep].tolist(), cls[keep].tolist()))
-        semantic = SemanticAccumulator(codes, targets or {}, instance_class, gt_class)
+        semantic = SemanticAccumulator(codes, targets or {}, instance_class, gt_class, frames=indices)
     for i in tqdm(sorted(set(indices) | set(ref_indices)), desc="evaluate", unit="frame", disable=not progress,
                   leave=False):
         frame = ds[i]
@@ -170,6 +170,13 @@ def comparison_picture(rgb: np.ndarray, depth: np.ndarray, rgb_render: np.ndarra
     return pic
 
 
+def strip_columns(order: list[int]) -> list[int]:
+    """The frames the semantic strip shows: STRIP_FRAMES spread evenly over ``order`` (sorted)."""
+    if not order:
+        return []
+    return sorted({order[k] for k in np.linspace(0, len(order) - 1, min(STRIP_FRAMES, len(order))).round().astype(int)})
+
+
 class SemanticAccumulator:
     """The semantic figures of a run's evaluation, gathered frame by frame (definitions in
     docs/evaluation.md).
@@ -180,11 +187,15 @@ class SemanticAccumulator:
         instance_class: the run's instance -> class id (its Gaussians' decoded classes), and
         gt_class: the data's instance -> class id (labels.json); with both, the class-level mIoU
             that semantic SLAM papers report (``semantic_class_miou``) is computed too.
+        frames: the frames that will be added (None: keep every frame's image); only the strip's
+            columns keep their colour image, so a long run's evaluation holds id images alone
+            (compact_ids), not 2.4 MB of colour per frame at 600x340.
     """
 
     def __init__(self, codes: InstanceCodes, targets: dict[int, np.ndarray], instance_class: dict[int, int] | None = None,
-                 gt_class: dict[int, int] | None = None) -> None:
+                 gt_class: dict[int, int] | None = None, frames: list[int] | None = None) -> None:
         self.codes = codes
+        self.strip_frames = None if frames is None else set(strip_columns(sorted(frames)))
         self.targets = targets
         self.instance_class = instance_class
         self.gt_class = gt_class
@@ -200,19 +211,20 @@ class SemanticAccumulator:
     def add(self, i: int, out, gt: np.ndarray | None, rgb: np.ndarray) -> np.ndarray:
         """Decode frame ``i``'s render (RenderOutput); returns its [H, W] instance ids."""
         ids = decode_render(self.codes, out.features, out.silhouette).cpu().numpy().astype(np.int64)
-        self.rendered[i] = ids
+        self.rendered[i] = compact_ids(ids)
         if gt is not None:
-            self.gt[i] = gt
+            self.gt[i] = compact_ids(gt)
             if self.instance_class is not None and self.gt_class is not None and gt.shape == ids.shape:
                 self._add_classes(ids, gt)
-        self.images[i] = rgb
+        if self.strip_frames is None or i in self.strip_frames:
+            self.images[i] = rgb
         target = self.targets.get(i)
         if target is not None and target.shape == ids.shape:
             has = target > 0
             self.with_target += int(has.sum())
             self.agree += int((ids[has] == target[has]).sum())
             if bool(has.any()):
-                t = torch.from_numpy(target).to(out.features.device)
+                t = torch.from_numpy(target.astype(np.int64)).to(out.features.device)
                 codes = self.codes.encode(t)
                 err = (out.features - codes).abs().mean(-1)
                 self.seg_l1.append(float(err[t > 0].mean()))
@@ -266,8 +278,7 @@ class SemanticAccumulator:
     def strip(self) -> np.ndarray:
         """RGB strip: frames across, their image, the map's instance render, S_updated and the
         ground truth (where there is one) below: do labels stay put over time?"""
-        order = sorted(self.rendered)
-        cols = sorted({order[k] for k in np.linspace(0, len(order) - 1, min(STRIP_FRAMES, len(order))).round().astype(int)})
+        cols = strip_columns(sorted(self.rendered))
         rows = [("map instance render (decoded channels)", [self.rendered[i] for i in cols])]
         if all(i in self.targets for i in cols):
             rows.append(("targets (S_updated)", [self.targets[i] for i in cols]))

@@ -450,7 +450,8 @@ def run_slam(
                 t_sem += late.host_seconds
         if target is not None:
             window[i] = current
-        if i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1:
+        is_keyframe = i % cfg.mapping.keyframe_every == 0 or i == n_frames - 1
+        if is_keyframe:
             keyframes.append(current)
             state.keyframe_ids.append(i)
             if 0 < cfg.mapping.max_keyframes < len(keyframes):
@@ -482,6 +483,7 @@ def run_slam(
         state.stats.append({"frame": i, "tracking_iters": track_stats["iters"], "tracking_loss": track_stats["loss"],
                             "tracking_s": t_track, "semantics_s": t_sem, "mapping_s": t_end - t_map, "frame_s": dt,
                             "gaussians": len(state.gmap), "added": added, "over_budget_removed": over_budget,
+                            "keyframe": is_keyframe,
                             "mapping_loss": map_stats["loss"], **memory_peaks(device)})
         # the frame's figures are read first: they show what the device held before the release
         state.stats[-1]["cache_released"] = release_cached(device)

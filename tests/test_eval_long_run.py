@@ -86,13 +86,16 @@ def test_benchmark_script_on_a_small_mesh(tmp_path, capsys):
         assert script.main(args) == 0
     report = json.loads((tmp_path / "bench" / "long_run.json").read_text())
     assert [w["first"] for w in report["windows"]] == [1, 2] and report["bound"] == 1.5
+    per_frame = report["per_frame"]
+    assert per_frame["frame"] == [0, 1, 2] and all(t > 0 for t in per_frame["frame_s"])
+    assert per_frame["keyframe"][0] is True and per_frame["keyframe"][-1] is True  # the first and the last
     assert report["peaks_mib"]["host_peak_rss_mib"] > 0 and report["peaks_mib"]["torch_peak_mib"] is None
     assert (tmp_path / "bench" / "long_run.png").is_file() and "| 1-1 |" in (tmp_path / "bench" / "long_run.md").read_text()
     assert (tmp_path / "scene" / "scene.json").is_file()
     capsys.readouterr()
     assert script.main(args) == 2  # the run is there: --resume or --overwrite
     assert "--resume" in capsys.readouterr().err
-    assert report["max_gaussians"] == 600_000 and max(w["gaussians"] for w in report["windows"]) == 768  # replica_long
+    assert report["max_gaussians"] == 400_000 and max(w["gaussians"] for w in report["windows"]) == 768  # replica_long
     with pytest.warns(UserWarning, match="LPIPS"):  # the scene is reused, the run replaced (with a budget)
         assert script.main([*args, "--overwrite", "--set", "mapping.max_gaussians=600"]) == 0
     report = json.loads((tmp_path / "bench" / "long_run.json").read_text())

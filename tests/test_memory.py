@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from stamics_warp.memory import KEYS, memory_peaks, release_cached, reset_peaks, run_peaks
+from stamics_warp.memory import MIB, KEYS, memory_peaks, release_cached, reset_peaks, run_peaks, should_release
 
 
 def _current_rss_mib() -> float:
@@ -23,7 +23,16 @@ def test_cpu_peaks_have_the_host_figure_only():
 
 
 def test_release_cached_does_nothing_on_the_cpu():
-    assert release_cached("cpu", below_free=1.0) is False
+    assert release_cached("cpu", below_free=1.0, above_cached_mib=0.0) is False
+
+
+def test_cache_is_released_when_the_device_is_short_or_torch_caches_too_much():
+    gib = int(1024 * MIB)
+    total = 80 * gib
+    assert not should_release(60 * gib, total, reserved=3 * gib, allocated=2 * gib, below_free=0.5, above_cached_mib=2048)
+    assert should_release(30 * gib, total, reserved=3 * gib, allocated=2 * gib, below_free=0.5, above_cached_mib=2048)
+    assert should_release(60 * gib, total, reserved=5 * gib, allocated=2 * gib, below_free=0.5, above_cached_mib=2048)
+    assert not should_release(60 * gib, total, reserved=4 * gib, allocated=2 * gib, below_free=0.5, above_cached_mib=2048)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm")
@@ -65,10 +74,21 @@ def test_cuda_peaks_see_torch_and_warp_allocations():
 def test_release_cached_gives_torch_cache_back_when_the_device_is_short():
     block = torch.empty(256 * 2**20, dtype=torch.uint8, device="cuda")
     del block  # cached by torch, not in use
-    assert release_cached("cuda", below_free=0.0) is False  # never short of "no memory free"
+    # never short of "no memory free", and no limit on the cache
+    assert release_cached("cuda", below_free=0.0, above_cached_mib=float("inf")) is False
     cached = torch.cuda.memory_reserved()
     unused = cached - torch.cuda.memory_allocated()
     assert unused >= 256 * 2**20, f"reserved {cached}, allocated {torch.cuda.memory_allocated()}"
     assert release_cached("cuda", below_free=1.0) is True  # always short
+    after = torch.cuda.memory_reserved()
+    assert after < cached, f"reserved {cached} before the release, {after} after"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_release_cached_gives_torch_cache_back_above_its_cap():
+    block = torch.empty(256 * 2**20, dtype=torch.uint8, device="cuda")
+    del block
+    cached = torch.cuda.memory_reserved()
+    assert release_cached("cuda", below_free=0.0, above_cached_mib=128.0) is True  # 256 MiB unused > 128
     after = torch.cuda.memory_reserved()
     assert after < cached, f"reserved {cached} before the release, {after} after"

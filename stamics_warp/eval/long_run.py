@@ -110,6 +110,16 @@ def windows_json(rows: list[FrameWindow]) -> list[dict]:
     return [asdict(r) for r in rows]
 
 
+# the frames' own figures in long_run.json, to tell a window's spikes apart (keyframes, the budget)
+PER_FRAME_KEYS = ("frame", "frame_s", "tracking_s", "mapping_s", "semantics_s", "tracking_iters", "gaussians", "added",
+                  "over_budget_removed", "keyframe", "torch_peak_mib", "device_used_mib")
+
+
+def per_frame_json(stats: list[dict]) -> dict[str, list]:
+    """One list per PER_FRAME_KEYS key over the frames (None where a frame lacks it: older checkpoints)."""
+    return {key: [s.get(key) for s in stats] for key in PER_FRAME_KEYS}
+
+
 _COLOURS = {"s/frame": (200, 90, 30), "bound": (60, 60, 220), "torch": (40, 150, 40), "warp": (200, 60, 160),
             "host RSS": (120, 120, 120), "Gaussians": (30, 130, 200), "device used": (0, 0, 0),
             "torch reserved": (40, 200, 200), "tracking": (30, 160, 90), "mapping": (150, 40, 150)}

@@ -200,11 +200,29 @@ def block_weights(factor: int, small_shape: tuple[int, int], shape: tuple[int, i
     return rows[:, None] * cols[None, :]
 
 
+def compact_ids(ids: np.ndarray) -> np.ndarray:
+    """The same ids in the smallest integer type that holds them exactly (uint16, int32 or int64).
+
+    An evaluation holds every frame's id images until its sequence figures are computed: at
+    int64 that was 1.6 MB a frame at 600x340, 3.2 GB for each kind of image over 2000 frames.
+    """
+    ids = np.asarray(ids)
+    if ids.size == 0:
+        return ids.astype(np.uint16)
+    lo, hi = int(ids.min()), int(ids.max())
+    for dtype in (np.uint16, np.int32):
+        info = np.iinfo(dtype)
+        if info.min <= lo and hi <= info.max:
+            return ids.astype(dtype, copy=False)
+    return ids.astype(np.int64, copy=False)
+
+
 def read_targets(out_dir: str | Path, frames: list[int]) -> dict[int, np.ndarray]:
     """The final targets a run wrote (``<out>/semantics``), merges applied.
 
     Returns:
-        frame index -> [H, W] int64 ids, for the requested frames that have a target file.
+        frame index -> [H, W] ids (compact_ids: uint16 unless merges name larger ids), for the
+        requested frames that have a target file.
     """
     folder = Path(out_dir) / TARGETS_DIR
     aliases: dict[int, int] = {}
@@ -226,7 +244,7 @@ def read_targets(out_dir: str | Path, frames: list[int]) -> dict[int, np.ndarray
         if aliases:
             uniq, inv = np.unique(ids, return_inverse=True)
             ids = np.array([resolve_alias(int(u), aliases) for u in uniq], np.int64)[inv].reshape(ids.shape)
-        out[i] = ids
+        out[i] = compact_ids(ids)
     return out
 
 
