@@ -7,7 +7,7 @@ mapping:
   # the keyframes held: 100 x 24 bytes a pixel (600x340: 0.5 GB on the device)
   max_keyframes: 100
   # the Gaussians: office0 at 600x340 has 478k after 100 frames and 1.19M after 600 without a
-  # budget; over it the map keeps the 90% its held keyframes see most. H100, 2000 frames: at
+  # budget; over it the map keeps the 90% the keyframes so far see most. H100, 2000 frames: at
   # 600k the slowest 100 frames took 1.78x the first 100's time, at 400k 1.45x (through frame
   # 1559, 0.25 s/frame; docs/benchmarks.md, 2026-12-22)
   max_gaussians: 400000

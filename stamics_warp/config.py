@@ -216,13 +216,13 @@ class MappingConfig:
         prune_radius_factor: Gaussians larger than this times the scene radius are removed.
         scene_radius_divisor: scene radius = max first-frame depth / this.
         max_gaussians: the map's budget (0: none). When pruning leaves more, the map keeps the
-            budget_fill x max_gaussians Gaussians that contribute most to the views it is
-            optimised for (the held keyframes and the current frame; ``mapping.map_budget``):
-            this bounds the map's memory and its per-frame work on long sequences. Each enforcement
-            renders every held keyframe once: cap them too (max_keyframes; replica_long.yaml).
+            budget_fill x max_gaussians Gaussians that contribute most to the views of every
+            keyframe so far (evicted ones included) and of the current frame
+            (``mapping.budget_views``, ``mapping.map_budget``): this bounds the map's memory and
+            its per-frame work on long sequences (replica_long.yaml).
         budget_fill: the fraction of max_gaussians kept when the budget is enforced: the room
             left is the next frames' densification, so the contribution renders (one forward
-            and backward per held keyframe) run every few frames rather than every frame.
+            and backward per keyframe pose) run every few frames rather than every frame.
     """
 
     iters: int = 60

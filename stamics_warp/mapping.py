@@ -404,6 +404,23 @@ def contributions(gmap: GaussianMap, views: list[torch.Tensor], intrinsics: Intr
     return best
 
 
+def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int) -> list[torch.Tensor]:
+    """The views the budget scores a map against at ``frame``: the pose of every keyframe so far
+    (every ``keyframe_every``-th frame, those that max_keyframes evicted included: a score needs
+    the pose alone) and the frame's own.
+
+    Args:
+        poses: [4, 4] world-to-camera of frames 0..frame (at least).
+        frame: the current frame.
+        keyframe_every: the keyframe interval (mapping.keyframe_every).
+    Returns:
+        the [4, 4] poses, in frame order, the current frame's last.
+    """
+    if not 0 <= frame < len(poses):
+        raise ValueError(f"frame {frame} has no pose ({len(poses)} poses)")
+    return [poses[j] for j in range(0, frame, keyframe_every)] + [poses[frame]]
+
+
 def map_budget(gmap: GaussianMap, cfg: MappingConfig, views: list[torch.Tensor], intrinsics: Intrinsics,
                settings: RenderSettings) -> tuple[GaussianMap, int]:
     """The map within ``cfg.max_gaussians``: over it, the budget_fill x max_gaussians Gaussians of

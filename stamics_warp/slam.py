@@ -24,7 +24,7 @@ from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
-from stamics_warp.mapping import LateTarget, SemanticLoss, densify, initial_map, map_budget, map_frames, map_is_finite, prune
+from stamics_warp.mapping import LateTarget, SemanticLoss, budget_views, densify, initial_map, map_budget, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, release_cached, reset_peaks
 from stamics_warp.render import check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
@@ -471,9 +471,10 @@ def run_slam(
         over_budget = 0
         if i % cfg.mapping.every == 0:
             state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
-            # the budget keeps what the held keyframes and this frame see (current may be a keyframe)
-            views = {kf.index: kf.w2c for kf in [*keyframes, current]}
-            state.gmap, over_budget = map_budget(state.gmap, cfg.mapping, list(views.values()), K, settings)
+            # scored on every keyframe's pose, so the views of keyframes max_keyframes evicted keep
+            # their surfaces (office0 500 frames, 30 held: depth L1 1.96 -> 1.56 cm; docs/benchmarks.md)
+            views = budget_views(state.w2c, i, cfg.mapping.keyframe_every)
+            state.gmap, over_budget = map_budget(state.gmap, cfg.mapping, views, K, settings)
             if not map_is_finite(state.gmap):
                 raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")
         t_end = time.perf_counter()

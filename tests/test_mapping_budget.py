@@ -9,7 +9,7 @@ import warp as wp
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.config import MappingConfig, load_config
 from stamics_warp.gaussians import GaussianMap
-from stamics_warp.mapping import contributions, map_budget
+from stamics_warp.mapping import budget_views, contributions, map_budget
 from stamics_warp.render import RenderSettings, render
 from stamics_warp.render_reference import render_reference
 
@@ -123,3 +123,34 @@ def test_budget_keeps_the_semantic_fields_of_what_it_keeps():
 def test_budget_rejects_bad_values(key, value, message):
     with pytest.raises(ValueError, match=message):
         load_config("default", [f"mapping.{key}={value}"])
+
+
+def test_budget_views_are_every_keyframes_pose_and_the_current_frames():
+    poses = [torch.eye(4) * (j + 1) for j in range(13)]  # told apart by their scale
+    picked = budget_views(poses, 12, keyframe_every=5)
+    assert [int(p[0, 0]) - 1 for p in picked] == [0, 5, 10, 12]
+    assert [int(p[0, 0]) - 1 for p in budget_views(poses, 10, keyframe_every=5)] == [0, 5, 10]  # no view twice
+    assert [int(p[0, 0]) - 1 for p in budget_views(poses, 0, keyframe_every=5)] == [0]
+    with pytest.raises(ValueError, match="frame 13 has no pose"):
+        budget_views(poses, 13, keyframe_every=5)
+
+
+def test_a_surface_only_an_old_keyframe_saw_survives_the_budget():
+    """Two walls, the left seen from frame 0 only, the right from frame 5 on: scored against every
+    keyframe's pose the left wall keeps its share; against the current view alone it is removed,
+    which is what scoring against the held keyframes did once max_keyframes had evicted frame 0."""
+    ys, xs = torch.meshgrid(torch.linspace(-0.6, 0.6, 8), torch.linspace(-0.8, 0.8, 10), indexing="ij")
+    wall = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.full((xs.numel(),), 2.0)], dim=1)
+    left, right = wall - torch.tensor([5.0, 0.0, 0.0]), wall + torch.tensor([5.0, 0.0, 0.0])
+    gmap = GaussianMap.from_points(torch.cat([left, right]), torch.rand(2 * len(wall), 3), torch.full((2 * len(wall),), 0.2),
+                                   opacity=0.99)
+    at_left = pose_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([5.0, 0.0, 0.0]))  # w2c: x + 5
+    at_right = pose_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([-5.0, 0.0, 0.0]))
+    poses = [at_left] + [at_right] * 7
+    cfg = MappingConfig(max_gaussians=len(gmap) - 1, budget_fill=(len(wall) + 0.5) / (len(gmap) - 1))  # keeps one wall's worth
+    kept, removed = map_budget(gmap, cfg, budget_views(poses, 7, keyframe_every=5), K, RenderSettings())
+    on_left = kept.means[:, 0] < 0
+    assert removed == len(wall) and len(kept) == len(wall)
+    assert int(on_left.sum()) > len(wall) // 4 and int((~on_left).sum()) > len(wall) // 4  # both walls keep a share
+    kept, _ = map_budget(gmap, cfg, [poses[7]], K, RenderSettings())
+    assert torch.equal(kept.means, right)  # the current view alone: the left wall goes whole
