@@ -30,10 +30,12 @@ mapping:
   prune_radius_factor: 0.1
   scene_radius_divisor: 3.0
   # Long sequences: at most this many keyframes held and Gaussians in the map (0: no cap). Over
-  # the Gaussian budget, the map keeps the 90% (budget_fill) that contribute most to the held
-  # keyframes' views (docs/benchmarks.md, "Long runs").
+  # the Gaussian budget, the map keeps the 90% (budget_fill) that contribute most to the views of
+  # the keyframes so far, at most budget_max_views of them spread evenly (docs/benchmarks.md,
+  # "Long runs").
   max_keyframes: 0
   max_gaussians: 0
+  budget_max_views: 200
 densify:
   silhouette_threshold: 0.5
   depth_error_factor: 50.0

@@ -223,6 +223,8 @@ class MappingConfig:
         budget_fill: the fraction of max_gaussians kept when the budget is enforced: the room
             left is the next frames' densification, so the contribution renders (one forward
             and backward per keyframe pose) run every few frames rather than every frame.
+        budget_max_views: at most this many keyframe poses scored (0: all), spread evenly over
+            the keyframes so far, so an enforcement's cost stops growing with the sequence.
     """
 
     iters: int = 60
@@ -246,9 +248,11 @@ class MappingConfig:
     scene_radius_divisor: float = 3.0
     max_gaussians: int = 0
     budget_fill: float = 0.9
+    budget_max_views: int = 200
 
     def __post_init__(self):
-        for name in ("iters", "first_frame_iters", "window", "max_keyframes", "max_gaussians"):
+        for name in ("iters", "first_frame_iters", "window", "max_keyframes", "max_gaussians",
+                     "budget_max_views"):
             _check_at_least(name, getattr(self, name), 0)
         if self.max_keyframes == 1:
             raise ValueError("max_keyframes must be 0 (every keyframe) or at least 2 (the latest and one other), got 1")

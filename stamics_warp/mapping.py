@@ -404,8 +404,8 @@ def contributions(gmap: GaussianMap, views: list[torch.Tensor], intrinsics: Intr
     return best
 
 
-def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int) -> list[torch.Tensor]:
-    """The views the budget scores a map against at ``frame``: the pose of every keyframe so far
+def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int, max_views: int = 0) -> list[torch.Tensor]:
+    """The views the budget scores a map against at ``frame``: the poses of the keyframes so far
     (every ``keyframe_every``-th frame, those that max_keyframes evicted included: a score needs
     the pose alone) and the frame's own.
 
@@ -413,12 +413,18 @@ def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int) -> 
         poses: [4, 4] world-to-camera of frames 0..frame (at least).
         frame: the current frame.
         keyframe_every: the keyframe interval (mapping.keyframe_every).
+        max_views: at most this many keyframe poses (0: all), spread evenly from the first to the
+            latest, so the cost of an enforcement stops growing with the sequence.
     Returns:
         the [4, 4] poses, in frame order, the current frame's last.
     """
     if not 0 <= frame < len(poses):
         raise ValueError(f"frame {frame} has no pose ({len(poses)} poses)")
-    return [poses[j] for j in range(0, frame, keyframe_every)] + [poses[frame]]
+    keyframes = list(range(0, frame, keyframe_every))
+    if 0 < max_views < len(keyframes):
+        picks = torch.linspace(0, len(keyframes) - 1, max_views).round().long().unique()  # sorted, first and last in
+        keyframes = [keyframes[int(k)] for k in picks]
+    return [poses[j] for j in keyframes] + [poses[frame]]
 
 
 def map_budget(gmap: GaussianMap, cfg: MappingConfig, views: list[torch.Tensor], intrinsics: Intrinsics,

@@ -473,7 +473,7 @@ def run_slam(
             state.gmap, _ = prune(state.gmap, cfg.mapping, state.scene_radius)
             # scored on every keyframe's pose, so the views of keyframes max_keyframes evicted keep
             # their surfaces (office0 500 frames, 30 held: depth L1 1.96 -> 1.56 cm; docs/benchmarks.md)
-            views = budget_views(state.w2c, i, cfg.mapping.keyframe_every)
+            views = budget_views(state.w2c, i, cfg.mapping.keyframe_every, cfg.mapping.budget_max_views)
             state.gmap, over_budget = map_budget(state.gmap, cfg.mapping, views, K, settings)
             if not map_is_finite(state.gmap):
                 raise SLAMDiverged(f"frame {i}: mapping produced non-finite Gaussians; last good checkpoint: {ckpt_path}")

@@ -118,6 +118,7 @@ def test_budget_keeps_the_semantic_fields_of_what_it_keeps():
 
 
 @pytest.mark.parametrize("key, value, message", [("max_gaussians", "-1", "max_gaussians"),
+                                                 ("budget_max_views", "-1", "budget_max_views"),
                                                  ("budget_fill", "0", "budget_fill"),
                                                  ("budget_fill", "1.5", "budget_fill")])
 def test_budget_rejects_bad_values(key, value, message):
@@ -133,6 +134,11 @@ def test_budget_views_are_every_keyframes_pose_and_the_current_frames():
     assert [int(p[0, 0]) - 1 for p in budget_views(poses, 0, keyframe_every=5)] == [0]
     with pytest.raises(ValueError, match="frame 13 has no pose"):
         budget_views(poses, 13, keyframe_every=5)
+    # capped: spread evenly from the first keyframe to the latest, the current frame always in
+    many = [torch.eye(4) * (j + 1) for j in range(101)]
+    assert [int(p[0, 0]) - 1 for p in budget_views(many, 100, keyframe_every=5, max_views=3)] == [0, 50, 95, 100]
+    assert len(budget_views(many, 100, keyframe_every=5, max_views=20)) == 21  # 20 keyframes: all of them
+    assert len(budget_views(many, 100, keyframe_every=1, max_views=7)) == 8
 
 
 def test_a_surface_only_an_old_keyframe_saw_survives_the_budget():
