@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from stamics_warp.config import ConfigError, load_config
-    from stamics_warp.run_folder import CHECKPOINT_NAME
+    from stamics_warp.run_folder import CHECKPOINT_NAME, interrupted_message, sigterm_as_interrupt
     from stamics_warp.slam import SLAMDiverged, run_slam
 
     ckpt = args.out / "run" / CHECKPOINT_NAME
@@ -140,11 +140,16 @@ def main(argv: list[str] | None = None) -> int:
         scene = scene_for(args)
         overrides = [f"data.root={scene}", "data.kind=replica", *args.overrides]
         cfg = load_config(args.cfg, overrides + ([f"device={args.device}"] if args.device else []))
-        result = run_slam(cfg, args.out / "run", max_frames=args.frames, resume=args.resume, overwrite=args.overwrite,
-                          progress=not args.no_progress)
+        with sigterm_as_interrupt():
+            result = run_slam(cfg, args.out / "run", max_frames=args.frames, resume=args.resume, overwrite=args.overwrite,
+                              progress=not args.no_progress)
     except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\n{interrupted_message(args.out / 'run')} (--report writes the report of the frames so far)",
+              file=sys.stderr)
+        return 130
     stats = torch.load(ckpt, weights_only=True)["stats"]
     heading = f"{len(stats)} frames of {scene} ({args.width}x{args.height}), config {args.cfg}, device {result.metrics.get('device', cfg.device)}"
     write_report(args.out, stats, args.window, heading, metrics=result.metrics, budget=cfg.mapping.max_gaussians)

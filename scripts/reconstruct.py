@@ -36,17 +36,23 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from stamics_warp.config import ConfigError, load_config
+    from stamics_warp.run_folder import interrupted_message, sigterm_as_interrupt
     from stamics_warp.slam import SLAMDiverged, run_slam
 
+    out = None
     try:
         overrides = list(args.overrides) + ([f"device={args.device}"] if args.device else [])
         cfg = load_config(args.cfg, overrides)
         out = Path(args.out) if args.out else Path("outputs") / cfg.name
-        result = run_slam(cfg, out, data_root=args.data, max_frames=args.frames, resume=args.resume,
-                          progress=not args.no_progress, overwrite=args.overwrite)
+        with sigterm_as_interrupt():
+            result = run_slam(cfg, out, data_root=args.data, max_frames=args.frames, resume=args.resume,
+                              progress=not args.no_progress, overwrite=args.overwrite)
     except (ConfigError, FileNotFoundError, ValueError, SLAMDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\n" + (interrupted_message(out) if out is not None else "interrupted"), file=sys.stderr)
+        return 130
     print(json.dumps(result.metrics, indent=2))
     # the folder as it stands, not a fixed list (the map exports are optional: output.export_usd / export_ply)
     print(f"outputs in {out}/: {', '.join(sorted(p.name for p in out.iterdir()))}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -163,3 +164,37 @@ def check_run_folder(folder: str | Path, *, resume: bool = False, overwrite: boo
                              "choose a new or empty --out")
     raise RunFolderError(f"output folder {folder} already holds a run ({_listing(names)}): --resume continues it, "
                          "--overwrite replaces it, or choose another --out")
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM (a batch job's time limit, ``kill``) stops the run as Ctrl-C does:
+    a KeyboardInterrupt the command reports with interrupted_message, instead of a silent exit.
+    The previous handler comes back after; outside the main thread it is left alone."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupted_message(out: str | Path) -> str:
+    """The line a command prints when its run is stopped (Ctrl-C, a job's time limit): what the
+    folder keeps and how to go on. A run checkpoints every ``output.checkpoint_every`` frames,
+    atomically, so the checkpoint there is whole: the frames after it are what is lost."""
+    import torch
+
+    ckpt = Path(out) / CHECKPOINT_NAME
+    if not ckpt.is_file():
+        return f"interrupted before the first checkpoint: {out} holds nothing to resume"
+    try:
+        frames = f"{int(torch.load(ckpt, weights_only=True, mmap=True)['frame_index'])} frames"
+    except Exception:  # noqa: BLE001 - the message must not fail; --resume reports a bad checkpoint itself
+        frames = "the frames of its last checkpoint"
+    return f"interrupted: {ckpt} keeps {frames}; add --resume to the same command to continue from there"

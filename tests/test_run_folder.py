@@ -1,6 +1,8 @@
 """The rule for running into an output folder again (stamics_warp.run_folder)."""
 from __future__ import annotations
 
+import sys
+
 import pytest
 
 from stamics_warp.atomic import temporary_name
@@ -86,3 +88,27 @@ def test_ablation_checks_every_run_folder_before_the_first_run(tmp_path, capsys)
     assert ablation.main(argv) == 2
     assert "default_with_semantics_seed0 already holds a run" in capsys.readouterr().err
     assert not (tmp_path / "default_without_semantics_seed0").exists()  # the first run never started
+
+
+def test_an_interruption_before_the_first_checkpoint_says_nothing_is_kept(tmp_path):
+    from stamics_warp.run_folder import interrupted_message
+
+    assert interrupted_message(tmp_path) == f"interrupted before the first checkpoint: {tmp_path} holds nothing to resume"
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")  # unreadable: the message still comes
+    assert interrupted_message(tmp_path).startswith(f"interrupted: {tmp_path / 'checkpoint.pt'} keeps the frames of its last")
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_sigterm_stops_a_run_as_ctrl_c_does_and_its_handler_comes_back():
+    import os
+    import signal
+
+    from stamics_warp.run_folder import sigterm_as_interrupt
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with sigterm_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)  # Python runs the handler at its next instruction
+            for _ in range(1000):
+                pass
+    assert signal.getsignal(signal.SIGTERM) == before

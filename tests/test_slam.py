@@ -410,3 +410,31 @@ def test_gaussian_budget_bounds_the_map_and_keeps_tracking(small_scene, full_run
 def test_keyframe_cap_rejects_bad_values(value, message):
     with pytest.raises(ValueError, match=message):
         load_config("default", [f"mapping.max_keyframes={value}"])
+
+
+def test_an_interrupted_run_says_what_it_keeps_and_resumes_to_the_same_result(small_scene, full_run, tmp_path, capsys,
+                                                                              monkeypatch):
+    """Ctrl-C during a run: one line naming the checkpoint, its frames and --resume, exit 130; the
+    same command with --resume then finishes with the uninterrupted run's poses."""
+    import stamics_warp.slam as slam_module
+    from scripts_reconstruct import main
+
+    real_run_slam = slam_module.run_slam
+
+    def stopped_after_frame_4(*args, **kwargs):
+        real_run_slam(*args, **{**kwargs, "stop_after": 4})
+        raise KeyboardInterrupt
+
+    out = tmp_path / "stopped"
+    args = ["--cfg", "default", "--out", str(out), *_cli_scene_args(small_scene),
+            "--set", "mapping.iters=12", "--set", "render.cpu_threads=1", "--set", "output.checkpoint_every=2",
+            "--set", "output.export_usd=false"]
+    monkeypatch.setattr(slam_module, "run_slam", stopped_after_frame_4)
+    assert main(args) == 130
+    err = capsys.readouterr().err.strip()
+    assert err == (f"interrupted: {out / 'checkpoint.pt'} keeps 4 frames; add --resume to the same command to "
+                   "continue from there"), err
+    monkeypatch.setattr(slam_module, "run_slam", real_run_slam)
+    assert main([*args, "--resume"]) == 0
+    resumed = np.loadtxt(out / "traj_est.txt")
+    assert np.array_equal(resumed, np.loadtxt(full_run.out_dir / "traj_est.txt"))
