@@ -35,6 +35,7 @@ from stamics_warp.semantics.map_semantics import resolve_alias  # noqa: E402
 from stamics_warp.semantics.metrics import evaluate_sequence  # noqa: E402
 from stamics_warp.semantics.naming import InstanceNamer, build_classifier  # noqa: E402
 from stamics_warp.semantics.visualize import make_strip, save_strip  # noqa: E402
+from stamics_warp.spacing import evenly_spaced  # noqa: E402
 
 
 def load_semantics_config(name: str | None, overrides: list[str]) -> SemanticsConfig:
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> dict:
         if not strip_at or min(strip_at) < 0 or max(strip_at) >= n:
             raise ValueError(f"--strip-at {args.strip_at!r}: positions must lie in 0..{n - 1}")
     else:
-        strip_at = set(np.unique(np.linspace(0, n - 1, min(args.strip_frames, n)).round().astype(int)).tolist())
+        strip_at = set(evenly_spaced(range(n), args.strip_frames))
     out = args.out
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file")

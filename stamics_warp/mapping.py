@@ -25,6 +25,7 @@ from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
 from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import block_pixels
+from stamics_warp.spacing import evenly_spaced
 
 
 def gaussians_from_pixels(
@@ -421,9 +422,8 @@ def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int, max
     if not 0 <= frame < len(poses):
         raise ValueError(f"frame {frame} has no pose ({len(poses)} poses)")
     keyframes = list(range(0, frame, keyframe_every))
-    if 0 < max_views < len(keyframes):
-        picks = torch.linspace(0, len(keyframes) - 1, max_views).round().long().unique()  # sorted, first and last in
-        keyframes = [keyframes[int(k)] for k in picks]
+    if max_views > 0:
+        keyframes = evenly_spaced(keyframes, max_views)
     return [poses[j] for j in keyframes] + [poses[frame]]
 
 

@@ -30,6 +30,7 @@ from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import compact_ids, decode_render, read_targets
 from stamics_warp.semantics.metrics import evaluate_sequence
 from stamics_warp.semantics.visualize import colourise, make_strip, save_strip
+from stamics_warp.spacing import evenly_spaced
 
 #: Columns of the semantic strip picture.
 STRIP_FRAMES = 6
@@ -172,9 +173,7 @@ def comparison_picture(rgb: np.ndarray, depth: np.ndarray, rgb_render: np.ndarra
 
 def strip_columns(order: list[int]) -> list[int]:
     """The frames the semantic strip shows: STRIP_FRAMES spread evenly over ``order`` (sorted)."""
-    if not order:
-        return []
-    return sorted({order[k] for k in np.linspace(0, len(order) - 1, min(STRIP_FRAMES, len(order))).round().astype(int)})
+    return evenly_spaced(order, STRIP_FRAMES)
 
 
 class SemanticAccumulator:
