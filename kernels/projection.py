@@ -12,6 +12,16 @@ from stamics_warp.kernels.lanes import LANE_SUM
 from stamics_warp.kernels.precision import float_types, kernel_module
 
 POSE_GRAD_SLOTS = wp.constant(1024)
+# The sums behind the pose gradient that the pose-only backward (rasterize.make_pose_backward_kernel)
+# adds up per pixel; ``pose_from_sums`` turns their total into d loss / d world-to-camera.
+POSE_SUMS = wp.constant(12)
+
+
+@functools.lru_cache(maxsize=None)
+def pose_sum_vector(scalar=wp.float32):
+    """The Warp vector of the POSE_SUMS sums in precision ``scalar``."""
+    float_types(scalar)
+    return wp.types.vector(length=POSE_SUMS, dtype=scalar)
 
 
 @functools.lru_cache(maxsize=None)
@@ -47,8 +57,8 @@ def make_footprint_funcs(scalar=wp.float32):
 
 @functools.lru_cache(maxsize=None)
 def make_projection_kernels(scalar=wp.float32):
-    """(project_gaussians, project_gaussians_backward, sum_pose_slots) in precision ``scalar``
-    (kernels/precision.py)."""
+    """(project_gaussians, project_gaussians_backward, sum_pose_slots, pose_from_sums) in
+    precision ``scalar`` (kernels/precision.py)."""
     types = float_types(scalar)
     vec2, vec3, mat33, mat44 = types.vec2, types.vec3, types.mat33, types.mat44
     module = kernel_module(scalar)
@@ -212,10 +222,38 @@ def make_projection_kernels(scalar=wp.float32):
         if lane == 0:
             out[0][r, c] = acc
 
-    return project_gaussians, project_gaussians_backward, sum_pose_slots
+    vecS = pose_sum_vector(scalar)
+
+    @wp.kernel(module=module)
+    def pose_from_sums(
+        sums: wp.array(dtype=vecS),  # [1] the pose backward's rows summed
+        w2c: wp.array(dtype=mat44),  # [1]
+        fx: scalar,
+        fy: scalar,
+        grad_w2c: wp.array(dtype=mat44),  # [1] output
+    ):
+        # The sums (rasterize.pair_pose_terms), in pixel units: with gp the gradient with respect to
+        # a Gaussian's camera-space centre p = R mu + t, S = sum gp p^T and s = sum gp; then
+        # d loss / d R = sum gp mu^T = (S - s t^T) R (mu = R^T (p - t)) and d loss / d t = s.
+        a = sums[0]
+        E = w2c[0]
+        S = mat33(a[0], a[1] * fx / fy, a[2] * fx,
+                  a[3] * fy / fx, a[4], a[5] * fy,
+                  a[6] / fx, a[7] / fy, a[8])
+        s = vec3(a[9] * fx, a[10] * fy, a[11])
+        t = vec3(E[0, 3], E[1, 3], E[2, 3])
+        R = mat33(E[0, 0], E[0, 1], E[0, 2], E[1, 0], E[1, 1], E[1, 2], E[2, 0], E[2, 1], E[2, 2])
+        G = (S - wp.outer(s, t)) * R
+        zero = scalar(0.0)
+        grad_w2c[0] = mat44(G[0, 0], G[0, 1], G[0, 2], s[0],
+                            G[1, 0], G[1, 1], G[1, 2], s[1],
+                            G[2, 0], G[2, 1], G[2, 2], s[2],
+                            zero, zero, zero, zero)
+
+    return project_gaussians, project_gaussians_backward, sum_pose_slots, pose_from_sums
 
 
 # The float32 build, the renderer's, made at import so that it joins this module's Warp module
 # before anything is launched from it.
 tile_touched, alpha_extent_sq = make_footprint_funcs(wp.float32)
-project_gaussians, project_gaussians_backward, sum_pose_slots = make_projection_kernels(wp.float32)
+project_gaussians, project_gaussians_backward, sum_pose_slots, pose_from_sums = make_projection_kernels(wp.float32)

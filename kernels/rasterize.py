@@ -34,18 +34,40 @@ import functools
 
 import warp as wp
 
+from stamics_warp.kernels.fastmath import fast_exp, fast_reciprocal
 from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, lane_any, lane_count, lane_index, lane_max,
                                         lane_scatter_sum)
 from stamics_warp.kernels.precision import float_types, kernel_module
+from stamics_warp.kernels.projection import POSE_SUMS, pose_sum_vector
 
 
 @wp.func
 def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
-    """Pixel (x, y) of thread ``tid``: threads run tile by tile, row-major inside a tile."""
+    """Pixel (x, y) of thread ``tid``: threads run tile by tile. Inside a tile whose edge is a
+    multiple of 8, each 32 consecutive threads (a CUDA warp) take a block of 8 x 4 pixels, the
+    blocks row-major; other tiles (the CPU's 4 x 4) are row-major pixel by pixel.
+
+    Why blocks: a warp walks every Gaussian of its tile, and only the lanes whose pixel the
+    Gaussian reaches do the pair's work while the others wait. SLAM maps are mostly Gaussians a
+    few pixels wide, which cover more of a compact 8 x 4 block than of a 16 x 2 row pair."""
     local = tid - tile * tile_size * tile_size
     ty = tile // tiles_x
     tx = tile - ty * tiles_x
-    return wp.vec2i(tx * tile_size + local % tile_size, ty * tile_size + local // tile_size)
+    lx = local % tile_size
+    ly = local // tile_size
+    if tile_size % 8 == 0:
+        warp = local // 32
+        lane = local - warp * 32
+        blocks_x = tile_size // 8
+        by = warp // blocks_x
+        lx = (warp - by * blocks_x) * 8 + lane % 8
+        ly = by * 4 + lane // 8
+    return wp.vec2i(tx * tile_size + lx, ty * tile_size + ly)
+
+
+def pose_rows_per_tile(tile_size: int) -> int:
+    """Rows of the pose backward's output per tile: one per 32 of its pixels (a CUDA warp)."""
+    return (tile_size * tile_size + 31) // 32
 
 
 def value_vector(num_channels: int, scalar=wp.float32):
@@ -58,6 +80,24 @@ def value_vector(num_channels: int, scalar=wp.float32):
 def _value_vector(num_channels: int, scalar):
     float_types(scalar)
     return wp.types.vector(length=num_channels, dtype=scalar)
+
+
+def make_pose_backward_kernel(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32):
+    """The backward of a render differentiated with respect to the camera pose alone (tracking).
+
+    It walks the same pairs as the full backward but adds each pair's share of the pose
+    gradient into 12 sums of its pixel (``pair_pose_terms``), summed over a warp's lanes and
+    added to one row per 32 pixels of a tile, [tiles * pose_rows_per_tile(tile)] vectors of 12:
+    no per-Gaussian sums over the lanes, no per-Gaussian atomics and no projection backward.
+    ``projection.pose_from_sums`` turns their sum into the gradient. Every channel moves the pose
+    (``feature_geometry`` concerns the Gaussians). Launched like the full backward; its own Warp
+    module, built on first use."""
+    return _pose_backward_kernel(num_channels, tile_size, staged, scalar)
+
+
+@functools.lru_cache(maxsize=None)
+def _pose_backward_kernel(num_channels: int, tile_size: int, staged: bool, scalar):
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, True)[3]()
 
 
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32,
@@ -73,7 +113,7 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
     dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
     ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``. ``scalar``: wp.float32
     (the renderer's) or wp.float64 (kernels/precision.py). Built once per set of arguments."""
-    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3)
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3)[:3]
 
 
 @functools.lru_cache(maxsize=None)
@@ -101,6 +141,17 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     scatter_width = min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
     vecP = wp.types.vector(length=scatter_width, dtype=scalar)
     scatter_all = lane_scatter_sum(scatter_width, scalar)
+    # the pose backward: 12 sums per thread, one row per 32 threads of a tile (a CUDA warp)
+    vecS = pose_sum_vector(scalar)
+    POSE_ROWS = wp.constant(pose_rows_per_tile(tile_size))
+
+    @wp.func(module=func_module)
+    def exact_reciprocal(x: scalar):
+        return scalar(1.0) / x
+
+    # float32: CUDA's approximate exp and reciprocal (kernels/fastmath.py; exact on the CPU)
+    exp = fast_exp if scalar is wp.float32 else wp.exp
+    reciprocal = fast_reciprocal if scalar is wp.float32 else exact_reciprocal
 
     @wp.func(module=func_module)
     def pair_alpha(q: vec4, opacity: scalar, fpx: scalar, fpy: scalar, alpha_max: scalar):
@@ -109,7 +160,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         ``q`` is (u, v, 1/sx, 1/sy)."""
         dx = (fpx - q[0]) * q[2]
         dy = (fpy - q[1]) * q[3]
-        gauss = wp.exp(-scalar(0.5) * (dx * dx + dy * dy))
+        gauss = exp(-scalar(0.5) * (dx * dx + dy * dy))
         a_raw = opacity * gauss
         return dx, dy, gauss, a_raw, wp.min(alpha_max, a_raw)
 
@@ -124,7 +175,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         Returns T, behind, behind_d updated past this Gaussian and its gradients (colour and
         features, depth, opacity, centre, sigma). ``val``, ``behind`` and ``gG`` are the values,
         the sums behind and ``gC`` as the geometry sees them (``geometry_part``)."""
-        inv_om = scalar(1.0) / (scalar(1.0) - a)  # the one division per used Gaussian-pixel pair
+        inv_om = reciprocal(scalar(1.0) - a)  # the one division per used Gaussian-pixel pair
         T_in = T * inv_om  # transmittance in front of this Gaussian
         w = a * T_in
         g_val = w * gC
@@ -513,8 +564,148 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                                      grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             hi = lo
 
+    @wp.func(module=func_module)
+    def pair_pose_terms(q: vec4, fpx: scalar, fpy: scalar, g_xy: vec2, g_s: vec2, g_d: scalar, z: scalar,
+                        cx: scalar, cy: scalar, dilation: scalar):
+        """One pair's share of the 12 sums behind the pose gradient (``POSE_SUMS``).
+
+        With u = fx x / z + cx, v = fy y / z + cy, s = sqrt((f r / z)^2 + dilation) and depth z, the
+        gradient with respect to the camera-space centre p = (x, y, z) is
+        (g_u fx / z, g_v fy / z, h / z), h = g_d z - g_u (px - cx) - g_v (py - cy)
+        + dilation (g_sx / sx + g_sy / sy) (sigma's share written through the pair's offsets, so
+        no division but 1 / z). The sums are taken in pixel units; ``pose_from_sums`` scales them
+        by the focal lengths and turns them into d loss / d world-to-camera."""
+        uc = q[0] - cx
+        vc = q[1] - cy
+        g_u = g_xy[0]
+        g_v = g_xy[1]
+        h = g_d * z - g_u * (fpx - cx) - g_v * (fpy - cy) + dilation * (q[2] * g_s[0] + q[3] * g_s[1])
+        inv_z = reciprocal(z)
+        return vecS(g_u * uc, g_u * vc, g_u, g_v * uc, g_v * vc, g_v, h * uc, h * vc, h,
+                    g_u * inv_z, g_v * inv_z, h * inv_z)
+
+    @wp.func(module=func_module)
+    def add_pose_sums(acc: vecS, row: int, pose_rows: wp.array(dtype=vecS)):
+        """A thread's sums added to its warp's row: on CUDA summed over the lanes first and added
+        by lane 0, the one add that row gets (deterministic); on the CPU each thread, one after
+        another, adds its own."""
+        for e in range(wp.static(POSE_SUMS)):
+            acc[e] = lane_sum(acc[e])
+        if lane_index() == 0:
+            wp.atomic_add(pose_rows, row, acc)
+
+    def rasterize_pose_backward(
+        first_tile: int,
+        tile_start: wp.array(dtype=wp.int32),
+        sorted_ids: wp.array(dtype=wp.int32),
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),
+        depth: wp.array(dtype=scalar),
+        values: wp.array(dtype=vecF),
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: scalar,
+        alpha_max: scalar,
+        cx: scalar,
+        cy: scalar,
+        dilation: scalar,
+        out_transmittance: wp.array(dtype=scalar),
+        out_last: wp.array(dtype=wp.int32),
+        grad_values: wp.array(dtype=vecF),
+        grad_depth_img: wp.array(dtype=scalar),
+        grad_alpha_img: wp.array(dtype=scalar),
+        pose_rows: wp.array(dtype=vecS),  # [tiles * POSE_ROWS] of POSE_SUMS sums, zeroed
+    ):
+        tid = wp.tid() + first_tile * TILE_SIZE * TILE_SIZE
+        tile = tid // (TILE_SIZE * TILE_SIZE)
+        p = tile_pixel(tid, tile, tiles_x, TILE_SIZE)
+        inside = p[0] < width and p[1] < height
+        start = tile_start[tile]
+        pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
+        T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
+                                                         grad_depth_img, grad_alpha_img)
+        T = T_final
+        behind = vecF()
+        behind_d = scalar(0.0)
+        acc = vecS()
+        for k in range(last - 1, start - 1, -1):
+            q = sorted_geometry[k]
+            dx, dy, gauss, a_raw, a = pair_alpha(q, sorted_opacity[k], fpx, fpy, alpha_max)
+            if a >= min_alpha:
+                g = sorted_ids[k]
+                d = depth[g]
+                T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                    q, dx, dy, gauss, a_raw, a, alpha_max, values[g], d, T, behind, behind_d, gC, gC, gD, gA, T_final)
+                acc += pair_pose_terms(q, fpx, fpy, g_xy, g_s, g_d, d, cx, cy, dilation)
+        add_pose_sums(acc, tile * POSE_ROWS + (tid - tile * BLOCK) // 32, pose_rows)
+
+    def rasterize_pose_backward_staged(
+        first_tile: int,
+        tile_start: wp.array(dtype=wp.int32),
+        sorted_ids: wp.array(dtype=wp.int32),
+        sorted_geometry: wp.array(dtype=vec4),
+        sorted_opacity: wp.array(dtype=scalar),
+        depth: wp.array(dtype=scalar),
+        values: wp.array(dtype=vecF),
+        width: int,
+        height: int,
+        tiles_x: int,
+        min_alpha: scalar,
+        alpha_max: scalar,
+        cx: scalar,
+        cy: scalar,
+        dilation: scalar,
+        out_transmittance: wp.array(dtype=scalar),
+        out_last: wp.array(dtype=wp.int32),
+        grad_values: wp.array(dtype=vecF),
+        grad_depth_img: wp.array(dtype=scalar),
+        grad_alpha_img: wp.array(dtype=scalar),
+        pose_rows: wp.array(dtype=vecS),
+    ):
+        # The batches come through shared memory as in the full backward (tile loads are the only
+        # collectives); a pixel's pairs add into its own 12 sums, with no per-Gaussian reduction.
+        block, j = wp.tid()
+        tile = block + first_tile
+        p = tile_pixel(tile * BLOCK + j, tile, tiles_x, TILE_SIZE)
+        inside = p[0] < width and p[1] < height
+        start = tile_start[tile]
+        pix = wp.min(p[1], height - 1) * width + wp.min(p[0], width - 1)
+        fpx = scalar(p[0])
+        fpy = scalar(p[1])
+        T_final, last, gC, gD, gA = load_pixel_gradients(inside, pix, start, out_transmittance, out_last, grad_values,
+                                                         grad_depth_img, grad_alpha_img)
+        T = T_final
+        behind = vecF()
+        behind_d = scalar(0.0)
+        acc = vecS()
+        hi = wp.tile_max(wp.tile(last))[0]
+        while hi > start:
+            lo = wp.max(start, hi - BATCH)
+            geometry = wp.tile_load(sorted_geometry, shape=BATCH, offset=lo, storage="shared")
+            opacity = wp.tile_load(sorted_opacity, shape=BATCH, offset=lo, storage="shared")
+            ids = wp.tile_load(sorted_ids, shape=BATCH, offset=lo, storage="shared")
+            batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
+            for i in range(wp.min(hi, last) - lo - 1, -1, -1):
+                q = geometry[i]
+                dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
+                if a >= min_alpha:
+                    d = batch_depth[i]
+                    T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                        q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], d, T, behind, behind_d, gC, gC, gD, gA,
+                        T_final)
+                    acc += pair_pose_terms(q, fpx, fpy, g_xy, g_s, g_d, d, cx, cy, dilation)
+            hi = lo
+        add_pose_sums(acc, tile * POSE_ROWS + j // 32, pose_rows)
+
     # Only the chosen form becomes kernels: the other would join the float64 build's module and
     # double its compilation (float32's kernels each have their own module, built on launch).
     forward, backward = (rasterize_forward_staged, rasterize_backward_staged) if staged else (rasterize_forward,
                                                                                            rasterize_backward)
-    return vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False)
+    pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
+    # the pose backward in a module of its own in either precision: built on first use only (tracking)
+    return (vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False),
+            functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False))

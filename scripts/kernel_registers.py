@@ -87,7 +87,7 @@ def kernel_registers(kernel, arch: int) -> int:
 
 
 def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
-    from stamics_warp.kernels.rasterize import make_rasterize_kernels
+    from stamics_warp.kernels.rasterize import make_pose_backward_kernel, make_rasterize_kernels
 
     out = []
     for c in channels:
@@ -101,6 +101,8 @@ def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
                 out.append({"kernel": "backward", "values": c, "form": form,
                             "features move geometry": ("yes" if feature_geometry else "no") if c > 3 else "",
                             "registers": kernel_registers(backward, arch)})
+            out.append({"kernel": "pose backward", "values": c, "form": form, "features move geometry": "",
+                        "registers": kernel_registers(make_pose_backward_kernel(c, 16, staged), arch)})
     for r in out:
         r["blocks of 256 / SM"] = blocks_per_sm(r["registers"])
     return out

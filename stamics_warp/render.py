@@ -29,8 +29,9 @@ from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, make_one_minus
 from stamics_warp.kernels.binning import make_binning_kernels, pad_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.precision import float_types
-from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, make_projection_kernels
-from stamics_warp.kernels.rasterize import make_rasterize_kernels, value_vector
+from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, make_projection_kernels, pose_sum_vector
+from stamics_warp.kernels.rasterize import (make_pose_backward_kernel, make_rasterize_kernels, pose_rows_per_tile,
+                                            value_vector)
 
 
 
@@ -176,11 +177,11 @@ def _build_precision_kernels(scalar) -> SimpleNamespace:
     """The projection, binning and element-wise kernels of precision ``scalar``. They are built
     together: the float64 ones share one Warp module, which a kernel added after its first
     launch would make compile again."""
-    project, project_backward, sum_slots = make_projection_kernels(scalar)
+    project, project_backward, sum_slots, from_sums = make_projection_kernels(scalar)
     emit, gather = make_binning_kernels(scalar)
     return SimpleNamespace(types=float_types(scalar), project_gaussians=project, project_gaussians_backward=project_backward,
-                           sum_pose_slots=sum_slots, emit_tile_keys=emit, gather_sorted_gaussians=gather,
-                           one_minus=make_one_minus(scalar))
+                           sum_pose_slots=sum_slots, pose_from_sums=from_sums, pose_sums=pose_sum_vector(scalar),
+                           emit_tile_keys=emit, gather_sorted_gaussians=gather, one_minus=make_one_minus(scalar))
 
 
 _PRECISION_KERNELS = {wp.float32: _build_precision_kernels(wp.float32)}  # float64 on its first render
@@ -489,12 +490,17 @@ def raster_backward(
     grad_alpha: wp.array,  # [P]
     want_pose: bool,
     want_appearance: bool = True,
+    want_geometry: bool = True,
 ) -> dict[str, wp.array]:
     """Gradients of the loss with respect to the inputs, given output gradients.
 
     ``want_pose`` adds the world-to-camera gradient; ``want_appearance=False`` leaves the colour,
-    feature and opacity gradients at zero (tracking needs only geometry) and skips their work.
+    feature and opacity gradients at zero and skips their work. With neither appearance nor
+    geometry (centres, radii) wanted, only the pose's gradient is computed, by the pose-only
+    backward (tracking: the map fixed), and the result holds "w2c" alone.
     """
+    if not (want_geometry or want_appearance):
+        return {"w2c": _pose_backward(st, grad_values, grad_depth, grad_alpha)} if want_pose else {}
     device = st.device
     kern, types = st.kernels, st.kernels.types
     vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar,
@@ -554,6 +560,36 @@ def raster_backward(
     return out
 
 
+def _pose_backward(st: RasterState, grad_values: wp.array, grad_depth: wp.array, grad_alpha: wp.array) -> wp.array:
+    """[1] mat44 d loss / d world-to-camera of a render whose Gaussians are fixed: one pass over
+    the pixels' pairs adding 12 sums per pixel (kernels/rasterize.py make_pose_backward_kernel),
+    their total (one reduction) and a one-thread kernel that turns it into the gradient."""
+    device = st.device
+    kern, types = st.kernels, st.kernels.types
+    pool = st.pool
+    grad = _array(pool, "grad_w2c", 1, types.mat44, device, zero=True)
+    if st.means.shape[0] == 0 or st.capacity == 0:
+        return grad
+    K = st.intrinsics
+    rows = _array(pool, "pose_rows", st.tiles_x * st.tiles_y * pose_rows_per_tile(st.tile), kern.pose_sums, device,
+                  zero=True)
+    sums = _array(pool, "pose_sums", 1, kern.pose_sums, device, zero=False)
+    kernel = make_pose_backward_kernel(st.num_channels, st.tile, st.staged, st.scalar)
+    # one thread or several on the CPU: the tiles' rows are disjoint, so no per-thread copies
+    _launch_raster(
+        st, kernel,
+        inputs=[st.tile_start, st.sorted_ids, st.sorted_geometry, st.sorted_opacity, st.depth, st.values,
+                K.width, K.height, st.tiles_x, st.settings.min_alpha, st.settings.alpha_max,
+                K.cx, K.cy, st.settings.screen_dilation, st.out_transmittance, st.out_last,
+                grad_values, grad_depth, grad_alpha],
+        outputs=[rows],
+    )
+    wp.utils.array_sum(rows, out=sums)
+    wp.launch(kern.pose_from_sums, dim=1, inputs=[sums, st.w2c, K.fx, K.fy], outputs=[grad], device=device,
+              record_tape=False)
+    return grad
+
+
 # --------------------------------------------------------------------------------------------
 # the wp.Tape front
 # --------------------------------------------------------------------------------------------
@@ -591,7 +627,8 @@ def rasterize_warp(
     def backward():
         grads = raster_backward(st, st.out_values.grad, st.out_depth.grad, alpha.grad,
                                 want_pose=w2c.requires_grad,
-                                want_appearance=opacity_logits.requires_grad or values.requires_grad)
+                                want_appearance=opacity_logits.requires_grad or values.requires_grad,
+                                want_geometry=means.requires_grad or log_radii.requires_grad)
         for name, arr in (("means", means), ("log_radii", log_radii), ("opacity_logits", opacity_logits),
                           ("values", values), ("w2c", w2c)):
             if arr.requires_grad:
@@ -709,15 +746,13 @@ class RasterizeFunction(torch.autograd.Function):
                 wp.from_torch(flat(g_alpha, (p,))),
                 want_pose=ctx.needs_input_grad[4],
                 want_appearance=ctx.needs_input_grad[2] or ctx.needs_input_grad[3],
+                want_geometry=ctx.needs_input_grad[0] or ctx.needs_input_grad[1],
             )
         n = st.means.shape[0]
-        result = [
-            wp.to_torch(grads["means"]).reshape(n, 3),
-            wp.to_torch(grads["log_radii"]),
-            wp.to_torch(grads["opacity_logits"]),
-            wp.to_torch(grads["values"]).reshape(n, f),
-            wp.to_torch(grads["w2c"]).reshape(4, 4) if ctx.needs_input_grad[4] else None,
-        ]
+        shapes = {"means": (n, 3), "log_radii": (n,), "opacity_logits": (n,), "values": (n, f), "w2c": (4, 4)}
+        # None where an input needs no gradient and none was computed (the pose-only backward)
+        result = [wp.to_torch(grads[name]).reshape(shape) if name in grads and (name != "w2c" or ctx.needs_input_grad[4])
+                  else None for name, shape in shapes.items()]
         inputs = ctx.inputs
         if not _graph_kept():  # free the intermediates now, as autograd frees saved tensors
             ctx.state = None

@@ -54,6 +54,14 @@ def test_rasterizer_compiles_for_cuda(num_channels, staged, feature_geometry, nv
 
 
 @pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
+@pytest.mark.parametrize("scalar", [wp.float32, wp.float64], ids=["float32", "float64"])
+def test_pose_backward_compiles_for_cuda(staged, scalar, nvrtc, tmp_path):
+    """The pose-only backward (tracking's), with its per-thread sums and their lane sums."""
+    kernel = rasterize.make_pose_backward_kernel(3, 16, staged, scalar)
+    assert len(_compile_to_ptx(kernel.module, tmp_path)) == 1
+
+
+@pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
 def test_float64_kernels_compile_for_cuda(staged, nvrtc, tmp_path):
     """The float64 build (kernels/precision.py) that gradcheck runs: double warp-lane sums,
     double atomics and shared-memory batches. Its projection, binning and element-wise kernels

@@ -9,7 +9,7 @@ import torch
 import warp as wp
 
 from stamics_warp.camera import Intrinsics, pose_matrix
-from stamics_warp.kernels.rasterize import value_vector
+from stamics_warp.kernels.rasterize import tile_pixel, value_vector
 from stamics_warp.render import IntersectionBudget, RenderSettings, rasterize_warp, render
 from stamics_warp.render_reference import render_reference
 
@@ -46,6 +46,27 @@ def assert_forward_matches(scene: dict, w2c: torch.Tensor, settings: RenderSetti
 @pytest.mark.parametrize("tile", [None, 1, 8, 16])
 def test_forward_matches_reference_random(seed, tile):
     assert_forward_matches(random_scene(seed), torch.eye(4), RenderSettings(tile_size=tile))
+
+
+@wp.kernel
+def _tile_pixels(tiles_x: int, tile_size: int, out: wp.array(dtype=wp.vec2i)):
+    tid = wp.tid()
+    out[tid] = tile_pixel(tid, tid // (tile_size * tile_size), tiles_x, tile_size)
+
+
+@pytest.mark.parametrize("tile", [4, 8, 16, 24, 32])
+def test_tile_pixel_covers_each_pixel_once(tile):
+    """The threads' pixels: every pixel of the tiles exactly once; with edges that are multiples
+    of 8 each 32 consecutive threads (a CUDA warp) form one 8 x 4 block."""
+    tiles_x, tiles_y = 3, 2
+    out = wp.empty(tiles_x * tiles_y * tile * tile, dtype=wp.vec2i, device="cpu")
+    wp.launch(_tile_pixels, dim=out.shape[0], inputs=[tiles_x, tile], outputs=[out], device="cpu")
+    xy = out.numpy()
+    assert len({tuple(p) for p in xy}) == xy.shape[0]
+    assert xy.min() == 0 and xy[:, 0].max() == tiles_x * tile - 1 and xy[:, 1].max() == tiles_y * tile - 1
+    if tile % 8 == 0:
+        warps = xy.reshape(-1, 32, 2)
+        assert ((warps.max(1) - warps.min(1)) == [7, 3]).all()
 
 
 def test_forward_matches_reference_hard_cases():
@@ -208,6 +229,34 @@ def test_pose_only_gradient_matches_full_backward(device):
     full, pose_only = pose_grad(True), pose_grad(False)
     assert full.abs().max() > 0
     assert torch.allclose(pose_only, full, rtol=1e-5, atol=1e-6 * full.abs().max().item())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+@pytest.mark.parametrize("staged", [True, False])
+def test_cuda_pose_only_gradient_in_a_crowded_scene(staged):
+    """The pose-only backward on CUDA where a tile lists more Gaussians than one shared-memory
+    batch holds (2000 on 3 x 3 tiles, some pixels terminating early), staged and per pixel:
+    the same pose gradient as the full backward, and as the float64 reference."""
+    params = random_scene(21, n=2000, c=0, spread=0.5)
+    g = torch.Generator().manual_seed(5)
+    params["quat"] = torch.tensor([1.0, 0.0, 0.0, 0.0]) + 0.05 * torch.randn(4, generator=g)
+    params["trans"] = 0.05 * torch.randn(3, generator=g)
+    loss = _loss_fn(21, 0)
+    settings = RenderSettings(staged=staged, screen_dilation=0.3)
+
+    def pose_grad(map_grad: bool, renderer=render, dtype=torch.float32, device="cuda"):
+        ps = {k: v.detach().to(device, dtype).requires_grad_(map_grad or k in ("quat", "trans")) for k, v in params.items()}
+        w2c = pose_matrix(ps["quat"], ps["trans"])
+        out = renderer(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, settings)
+        loss(type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])).backward()
+        return torch.cat([ps["quat"].grad, ps["trans"].grad]).double().cpu()
+
+    reference = pose_grad(False, render_reference, torch.float64, "cpu")
+    full, pose_only = pose_grad(True), pose_grad(False)
+    scale = reference.abs().max().item()
+    assert scale > 0
+    assert (pose_only - full).abs().max().item() <= 1e-4 * scale
+    assert (pose_only - reference).abs().max().item() <= 1e-3 * scale
 
 
 def test_gradients_with_saturated_and_terminated_pixels():
@@ -590,7 +639,8 @@ def test_sixteen_feature_channels_match_the_reference():
 @pytest.mark.parametrize("map_grad", [True, False])  # mapping's backward, and tracking's (pose only)
 def test_cpu_threads_render_like_one_thread(map_grad):
     """A CPU render split among threads: the same pixels exactly, the same gradients up to the
-    order of their sums, and the same bits again for the same thread count."""
+    order of their sums (the pose-only backward's bit for bit), and the same bits again for the
+    same thread count."""
     params, loss = _params(6), _loss_fn(6, 2)
 
     def run(threads: int, budget: IntersectionBudget | None = None):
@@ -608,7 +658,10 @@ def test_cpu_threads_render_like_one_thread(map_grad):
     budget.begin()
     run(3, budget)
     again, g_again = run(3, budget)  # into the first one's arrays, cleared
-    assert budget.end() and any(".thread2" in name for name in budget.buffers)
+    assert budget.end()
+    # mapping's helpers accumulate into arrays of their own; the pose-only backward's threads
+    # add to their tiles' rows, disjoint, and need none
+    assert any(".thread2" in name for name in budget.buffers) == map_grad
     assert set(g_one) == ({"means", "log_radii", "opacity_logits", "colors", "features", "quat", "trans"}
                           if map_grad else {"quat", "trans"})
     for name in FIELDS:
@@ -617,7 +670,10 @@ def test_cpu_threads_render_like_one_thread(map_grad):
     for name, want in g_one.items():
         assert want.abs().max() > 0, name
         for got in (g_three, g_eight):
-            torch.testing.assert_close(got[name], want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
+            if map_grad:
+                torch.testing.assert_close(got[name], want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
+            else:  # per-tile rows summed in one order whatever the thread count: the same bits
+                assert torch.equal(got[name], want), name
         assert torch.equal(g_again[name], g_three[name]), name
 
 

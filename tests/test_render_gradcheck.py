@@ -2,7 +2,8 @@
 
 - the kernels' float64 build against the dense float64 reference and under gradcheck, for every
   input render() differentiates: means, log radii, opacity logits, colours, feature channels and
-  the pose (quaternion + translation through ``pose_matrix``, and the 4x4 matrix itself);
+  the pose (quaternion + translation through ``pose_matrix``, and the 4x4 matrix itself), also
+  through the pose-only backward that tracking runs (the map fixed);
 - ``retain_graph`` (backward twice gives the same gradients) and no double backward (a clear
   error, also from ``gradgradcheck``);
 - mixed precisions are refused;
@@ -148,9 +149,42 @@ def test_gradcheck_staged_kernels(cpu_blocks):
     assert torch.autograd.gradcheck(_outputs_of(names, base, RenderSettings(staged=True, tile_size=1)), inputs)
 
 
+@pytest.mark.parametrize("staged", [False, True])
+def test_gradcheck_pose_only(staged, request):
+    """The pose-only backward (tracking's: every Gaussian fixed, so only the pose is
+    differentiated) under gradcheck, quaternion and translation, with the screen-space dilation;
+    per pixel and staged."""
+    if staged:
+        request.getfixturevalue("cpu_blocks")
+    settings = RenderSettings(screen_dilation=0.3, staged=True, tile_size=1) if staged else RenderSettings(screen_dilation=0.3)
+    base = gradcheck_scene()
+    inputs = tuple(base[n].clone().requires_grad_(True) for n in ("quat", "trans"))
+    assert torch.autograd.gradcheck(_outputs_of(("quat", "trans"), base, settings), inputs)
+
+
+@pytest.mark.parametrize("form", ["per_pixel", "threads", "staged"])
+def test_pose_only_backward_equals_the_full_one(form, request):
+    """The pose gradient of the pose-only backward equals the full backward's (which sums each
+    Gaussian's gradients and projects them back) to float64 rounding: per pixel on one thread and
+    on three (their tiles' rows apart), and staged in tiles of 4 x 4."""
+    settings = {"per_pixel": RenderSettings(screen_dilation=0.3), "threads": RenderSettings(cpu_threads=3, tile_size=2),
+                "staged": RenderSettings(staged=True, tile_size=4)}[form]
+    if form == "staged":
+        request.getfixturevalue("cpu_blocks")
+
+    def pose_grads(map_grad: bool):
+        p = {k: v.clone().requires_grad_(map_grad or k in ("quat", "trans")) for k, v in gradcheck_scene().items()}
+        return _grads(_render(p, settings), p, ("quat", "trans"))
+
+    for got, want in zip(pose_grads(False), pose_grads(True)):
+        scale = want.abs().max().item()
+        assert scale > 0 and (got - want).abs().max().item() <= 1e-12 * scale
+
+
 def test_gradcheck_pose_matrix():
     """The world-to-camera matrix itself, in every one of its 16 entries (check_inputs off: a
-    finite-difference step leaves the rigid transforms, which the input check would refuse)."""
+    finite-difference step leaves the rigid transforms, which the input check would refuse),
+    through the pose-only backward (nothing else is differentiated)."""
     base = gradcheck_scene()
     w2c = pose_matrix(base.pop("quat"), base.pop("trans")).detach().requires_grad_(True)
     assert torch.autograd.gradcheck(_outputs_of(("w2c",), base, RenderSettings(check_inputs=False)), (w2c,))
