@@ -60,7 +60,9 @@ class RenderSettings:
             CUDA graph (stamics_warp.graphs.StepGraph) on CUDA; False launches every operation
             from the host each iteration. No effect on the CPU or on a single render.
         feature_geometry_grad: a loss on the feature channels moves the Gaussians' geometry
-            (centres, radii, opacities) too; False lets it reach the feature channels only.
+            (centres, radii, opacities) too; False lets it reach the feature channels only. A
+            render differentiated with respect to its pose alone (tracking, the map fixed) lets
+            every channel move the pose either way.
         cpu_threads: threads compositing a CPU render (Warp runs a CPU launch on one thread, so
             the render splits its tiles among these, each thread's gradients summed apart);
             None: one per core this process may use. Results are deterministic for a given

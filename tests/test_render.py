@@ -630,6 +630,29 @@ def test_feature_loss_kept_off_the_geometry(device):
     torch.testing.assert_close(kept_off["colors"], full["colors"], rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_feature_loss_moves_the_pose_in_tracking(device):
+    """Tracking's semantic term (the map fixed, a loss on the feature channels alone) moves the
+    pose whatever feature_geometry_grad says (it concerns the Gaussians): the pose-only backward
+    gives the float64 reference's gradient either way."""
+    scene = random_scene(5, c=16)
+    weights = torch.randn(K.height, K.width, 16, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    quat, trans = torch.tensor([0.99, 0.04, -0.03, 0.02]), torch.tensor([0.02, -0.03, 0.05])
+
+    def pose_grad(settings: RenderSettings, renderer=render, dtype=torch.float32, dev=device) -> torch.Tensor:
+        q, t = (x.to(dev, dtype).clone().requires_grad_(True) for x in (quat, trans))
+        out = renderer(**{k: v.to(dev, dtype) for k, v in scene.items()}, w2c=pose_matrix(q, t), intrinsics=K,
+                       settings=settings)
+        (weights.to(dev) * out.features.double()).sum().backward()
+        return torch.cat([q.grad, t.grad]).double().cpu()
+
+    want = pose_grad(RenderSettings(), render_reference, torch.float64, "cpu")
+    assert want.abs().max() > 1e-3
+    for settings in (RenderSettings(), RenderSettings(feature_geometry_grad=False)):
+        got = pose_grad(settings)
+        assert (got - want).abs().max() <= 1e-4 * want.abs().max(), settings.feature_geometry_grad
+
+
 def test_sixteen_feature_channels_match_the_reference():
     """The SLAM's channel width (16, a 19-float value vector) renders like the float64 reference."""
     assert_forward_matches(random_scene(7, c=16), torch.eye(4))
