@@ -91,7 +91,7 @@ def make_binning_kernels(scalar=wp.float32):
     types = float_types(scalar)
     vec2, vec4 = types.vec2, types.vec4
     module = kernel_module(scalar)
-    tile_touched, alpha_extent_sq = make_footprint_funcs(scalar)
+    tile_touched, alpha_extent_sq, _ = make_footprint_funcs(scalar)
 
     @wp.kernel(module=module)
     def emit_tile_keys(

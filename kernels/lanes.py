@@ -172,3 +172,47 @@ def lane_scatter_sum(width: int, scalar=wp.float32):
         raise ValueError(f"lane_scatter_sum: width must be one of {SCATTER_WIDTHS} and scalar wp.float32 or "
                          f"wp.float64, got {width}, {scalar}")
     return _SCATTER_SUMS[width, scalar]
+
+
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+    return (int)__ballot_sync({_FULL}, x);
+#else
+    return x != 0 ? 1 : 0;
+#endif
+""")
+def lane_ballot(x: int) -> int:
+    """Bit l set where lane l's ``x`` is non-zero (the CPU's one thread: bit 0)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs(m) - 1;
+#else
+    return __builtin_ctz((unsigned)m);
+#endif
+""")
+def lowest_bit(m: int) -> int:
+    """Index of the lowest set bit of a non-zero ``m``."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return 31 - __clz(m);
+#else
+    return 31 - __builtin_clz((unsigned)m);
+#endif
+""")
+def highest_bit(m: int) -> int:
+    """Index of the highest set bit of a non-zero ``m``."""
+    ...
+
+
+@wp.func_native("""
+    return (int)((unsigned)m & ~(1u << b));
+""")
+def clear_bit(m: int, b: int) -> int:
+    """``m`` with bit ``b`` cleared (unsigned arithmetic: bit 31 too)."""
+    ...

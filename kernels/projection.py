@@ -26,9 +26,20 @@ def pose_sum_vector(scalar=wp.float32):
 
 @functools.lru_cache(maxsize=None)
 def make_footprint_funcs(scalar=wp.float32):
-    """(tile_touched, alpha_extent_sq) in precision ``scalar``: the footprint tests that the
-    projection (which counts a Gaussian's tiles) and the binning (which emits them) share."""
+    """(tile_touched, alpha_extent_sq, rect_touched) in precision ``scalar``: the footprint tests
+    that the projection (which counts a Gaussian's tiles), the binning (which emits them) and the
+    raster kernels (which skip the Gaussians a warp's pixels do not reach) share."""
     module = kernel_module(scalar)
+
+    @wp.func(module=module)
+    def rect_touched(u: scalar, v: scalar, inv_sx: scalar, inv_sy: scalar, ext2: scalar, x_lo: int, y_lo: int,
+                     x_hi: int, y_hi: int):
+        """``tile_touched`` for the pixel rectangle [x_lo, x_hi] x [y_lo, y_hi] (inclusive); the
+        raster kernels ask it for the 8 x 4 pixels of a CUDA warp."""
+        # the falloff is separable: the nearest pixel centre is the nearest integer on each axis
+        dx = (wp.clamp(wp.round(u), scalar(x_lo), scalar(x_hi)) - u) * inv_sx
+        dy = (wp.clamp(wp.round(v), scalar(y_lo), scalar(y_hi)) - v) * inv_sy
+        return dx * dx + dy * dy <= ext2 * scalar(1.0001) + scalar(1e-4)
 
     @wp.func(module=module)
     def tile_touched(u: scalar, v: scalar, inv_sx: scalar, inv_sy: scalar, ext2: scalar, tx: int, ty: int,
@@ -40,19 +51,16 @@ def make_footprint_funcs(scalar=wp.float32):
         every pixel computes alpha below min_alpha and skips it (11-12% of the pairs on room0's
         first-frame map). The margin keeps a pixel on the boundary that the raster kernels, rounding
         otherwise, would still draw."""
-        x_lo = scalar(tx * tile_size)
-        y_lo = scalar(ty * tile_size)
-        # the falloff is separable: the nearest pixel centre is the nearest integer on each axis
-        dx = (wp.clamp(wp.round(u), x_lo, x_lo + scalar(tile_size - 1)) - u) * inv_sx
-        dy = (wp.clamp(wp.round(v), y_lo, y_lo + scalar(tile_size - 1)) - v) * inv_sy
-        return dx * dx + dy * dy <= ext2 * scalar(1.0001) + scalar(1e-4)
+        x_lo = tx * tile_size
+        y_lo = ty * tile_size
+        return rect_touched(u, v, inv_sx, inv_sy, ext2, x_lo, y_lo, x_lo + tile_size - 1, y_lo + tile_size - 1)
 
     @wp.func(module=module)
     def alpha_extent_sq(o: scalar, min_alpha: scalar):
         """(d / sigma)^2 beyond which o exp(-(d / sigma)^2 / 2) is below min_alpha."""
         return scalar(2.0) * wp.log(o / min_alpha)
 
-    return tile_touched, alpha_extent_sq
+    return tile_touched, alpha_extent_sq, rect_touched
 
 
 @functools.lru_cache(maxsize=None)
@@ -62,7 +70,7 @@ def make_projection_kernels(scalar=wp.float32):
     types = float_types(scalar)
     vec2, vec3, mat33, mat44 = types.vec2, types.vec3, types.mat33, types.mat44
     module = kernel_module(scalar)
-    tile_touched, alpha_extent_sq = make_footprint_funcs(scalar)
+    tile_touched, alpha_extent_sq, _ = make_footprint_funcs(scalar)
     lane_sum = LANE_SUM[scalar]
 
     @wp.kernel(module=module)
@@ -255,5 +263,5 @@ def make_projection_kernels(scalar=wp.float32):
 
 # The float32 build, the renderer's, made at import so that it joins this module's Warp module
 # before anything is launched from it.
-tile_touched, alpha_extent_sq = make_footprint_funcs(wp.float32)
+tile_touched, alpha_extent_sq, rect_touched = make_footprint_funcs(wp.float32)
 project_gaussians, project_gaussians_backward, sum_pose_slots, pose_from_sums = make_projection_kernels(wp.float32)

@@ -35,10 +35,10 @@ import functools
 import warp as wp
 
 from stamics_warp.kernels.fastmath import fast_exp, fast_reciprocal
-from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, lane_any, lane_count, lane_index, lane_max,
-                                        lane_scatter_sum)
+from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, clear_bit, highest_bit, lane_any, lane_ballot,
+                                        lane_count, lane_index, lane_max, lane_scatter_sum, lowest_bit)
 from stamics_warp.kernels.precision import float_types, kernel_module
-from stamics_warp.kernels.projection import POSE_SUMS, pose_sum_vector
+from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pose_sum_vector
 
 
 @wp.func
@@ -141,6 +141,11 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     scatter_width = min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
     vecP = wp.types.vector(length=scatter_width, dtype=scalar)
     scatter_all = lane_scatter_sum(scatter_width, scalar)
+    # The staged kernels' warps skip the Gaussians that reach none of their pixels (``warp_rect``)
+    # for colour alone: tracking's renders and most of mapping's. With the feature channels the
+    # loop that skips costs the forward 50 registers (70 -> 121 at 3 + 16, three blocks per SM
+    # to two) and the colour-geometry backward one block per SM, so they keep walking every one.
+    warp_skip = num_channels <= 3
     # the pose backward: 12 sums per thread, one row per 32 threads of a tile (a CUDA warp)
     vecS = pose_sum_vector(scalar)
     POSE_ROWS = wp.constant(pose_rows_per_tile(tile_size))
@@ -149,9 +154,30 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     def exact_reciprocal(x: scalar):
         return scalar(1.0) / x
 
+    _, alpha_extent_sq, rect_touched = make_footprint_funcs(scalar)
     # float32: CUDA's approximate exp and reciprocal (kernels/fastmath.py; exact on the CPU)
     exp = fast_exp if scalar is wp.float32 else wp.exp
     reciprocal = fast_reciprocal if scalar is wp.float32 else exact_reciprocal
+
+    @wp.func(module=func_module)
+    def warp_rect(p: wp.vec2i):
+        """The pixels whose lanes walk a batch together, [x0, y0, x1, y1] inclusive: a CUDA warp's
+        8 x 4 block (``tile_pixel``), the CPU thread's own pixel."""
+        if lane_count() == 1:
+            return wp.vec4i(p[0], p[1], p[0], p[1])
+        lane = lane_index()
+        x0 = p[0] - lane % 8
+        y0 = p[1] - lane // 8
+        return wp.vec4i(x0, y0, x0 + 7, y0 + 3)
+
+    @wp.func(module=func_module)
+    def reaches_rect(q: vec4, opacity: scalar, rect: wp.vec4i, min_alpha: scalar):
+        """1 when the Gaussian (u, v, 1/sx, 1/sy) may reach min_alpha at a pixel of ``rect`` (the
+        binning's test with its margin: never false where a pixel would draw it), else 0."""
+        hit = 0
+        if rect_touched(q[0], q[1], q[2], q[3], alpha_extent_sq(opacity, min_alpha), rect[0], rect[1], rect[2], rect[3]):
+            hit = 1
+        return hit
 
     @wp.func(module=func_module)
     def pair_alpha(q: vec4, opacity: scalar, fpx: scalar, fpy: scalar, alpha_max: scalar):
@@ -466,6 +492,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         if not inside:
             done = 1
         base = start
+        lane = lane_index()
+        lanes = lane_count()
+        rect = warp_rect(p)
         while base < end:
             if wp.tile_sum(wp.tile(done))[0] == BLOCK:
                 break  # every pixel of the tile is done: the rest of its list is not read
@@ -475,22 +504,49 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             # colour + features and depth gathered through the ids, once per block
             batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
             batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
-            if done == 0:
-                for i in range(wp.min(BATCH, end - base)):
+            count = wp.min(BATCH, end - base)
+            if wp.static(not warp_skip):
+                if done == 0:
+                    for i in range(count):
+                        dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
+                        if a < min_alpha:
+                            continue
+                        T_next = T * (scalar(1.0) - a)
+                        if T_next < t_eps:
+                            done = 1
+                            break
+                        w = a * T
+                        acc = acc + w * batch_values[i]
+                        d = batch_depth[i]
+                        acc_d += w * d
+                        acc_d2 += w * d * d
+                        T = T_next
+                        last = base + i + 1
+                count = 0
+            if lane_any(1 - done) == 0:
+                count = 0  # every pixel of this warp is done
+            # The warp walks only the Gaussians that reach its pixels: its lanes test 32 of the
+            # batch at once, and the ballot's bits, lowest first, keep the depth order.
+            for k0 in range(0, count, lanes):
+                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
+                                if k0 + lane < count else 0)
+                while m != 0:
+                    b = lowest_bit(m)
+                    m = clear_bit(m, b)
+                    i = k0 + b
                     dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
-                    if a < min_alpha:
-                        continue
-                    T_next = T * (scalar(1.0) - a)
-                    if T_next < t_eps:
-                        done = 1
-                        break
-                    w = a * T
-                    acc = acc + w * batch_values[i]
-                    d = batch_depth[i]
-                    acc_d += w * d
-                    acc_d2 += w * d * d
-                    T = T_next
-                    last = base + i + 1
+                    if done == 0 and a >= min_alpha:
+                        T_next = T * (scalar(1.0) - a)
+                        if T_next < t_eps:
+                            done = 1
+                        else:
+                            w = a * T
+                            acc = acc + w * batch_values[i]
+                            d = batch_depth[i]
+                            acc_d += w * d
+                            acc_d2 += w * d * d
+                            T = T_next
+                            last = base + i + 1
             base += BATCH
         if inside:
             store_pixel(p[1] * width + p[0], acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq,
@@ -538,6 +594,10 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         behind = vecG()
         behind_d = scalar(0.0)
         hi = wp.tile_max(wp.tile(last))[0]
+        lane = lane_index()
+        lanes = lane_count()
+        rect = warp_rect(p)
+        warp_last = lane_max(last)
         while hi > start:
             lo = wp.max(start, hi - BATCH)
             geometry = wp.tile_load(sorted_geometry, shape=BATCH, offset=lo, storage="shared")
@@ -546,22 +606,51 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             # colour + features and depth gathered through the ids, once per block
             batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
             batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
-            for i in range(hi - lo - 1, -1, -1):
-                q = geometry[i]
-                dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
-                used = lo + i < last and a >= min_alpha
-                g_val = vecF()
-                g_d = scalar(0.0)
-                g_o = scalar(0.0)
-                g_xy = vec2()
-                g_s = vec2()
-                g = ids[i]
-                if used:
-                    T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                        q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
-                        behind, behind_d, gC, gG, gD, gA, T_final)
-                write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
-                                     grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+            # as the forward, the warp walks only the Gaussians that reach its pixels (and come
+            # before the last one any of them used), highest bit first: back to front
+            count = wp.max(0, wp.min(hi, warp_last) - lo)
+            if wp.static(not warp_skip):
+                for i in range(count - 1, -1, -1):
+                    q = geometry[i]
+                    dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
+                    used = lo + i < last and a >= min_alpha
+                    g_val = vecF()
+                    g_d = scalar(0.0)
+                    g_o = scalar(0.0)
+                    g_xy = vec2()
+                    g_s = vec2()
+                    g = ids[i]
+                    if used:
+                        T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                            q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
+                            behind, behind_d, gC, gG, gD, gA, T_final)
+                    write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+                count = 0
+            k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
+            while k0 >= 0:
+                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
+                                if k0 + lane < count else 0)
+                while m != 0:
+                    b = highest_bit(m)
+                    m = clear_bit(m, b)
+                    i = k0 + b
+                    q = geometry[i]
+                    dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
+                    used = lo + i < last and a >= min_alpha
+                    g_val = vecF()
+                    g_d = scalar(0.0)
+                    g_o = scalar(0.0)
+                    g_xy = vec2()
+                    g_s = vec2()
+                    g = ids[i]
+                    if used:
+                        T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                            q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
+                            behind, behind_d, gC, gG, gD, gA, T_final)
+                    write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+                k0 -= lanes
             hi = lo
 
     @wp.func(module=func_module)
@@ -682,6 +771,10 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         behind_d = scalar(0.0)
         acc = vecS()
         hi = wp.tile_max(wp.tile(last))[0]
+        lane = lane_index()
+        lanes = lane_count()
+        rect = warp_rect(p)
+        warp_last = lane_max(last)
         while hi > start:
             lo = wp.max(start, hi - BATCH)
             geometry = wp.tile_load(sorted_geometry, shape=BATCH, offset=lo, storage="shared")
@@ -689,15 +782,24 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             ids = wp.tile_load(sorted_ids, shape=BATCH, offset=lo, storage="shared")
             batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
             batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
-            for i in range(wp.min(hi, last) - lo - 1, -1, -1):
-                q = geometry[i]
-                dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
-                if a >= min_alpha:
-                    d = batch_depth[i]
-                    T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                        q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], d, T, behind, behind_d, gC, gC, gD, gA,
-                        T_final)
-                    acc += pair_pose_terms(q, fpx, fpy, g_xy, g_s, g_d, d, cx, cy, dilation)
+            count = wp.max(0, wp.min(hi, warp_last) - lo)
+            k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
+            while k0 >= 0:
+                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
+                                if k0 + lane < count else 0)
+                while m != 0:
+                    b = highest_bit(m)
+                    m = clear_bit(m, b)
+                    i = k0 + b
+                    q = geometry[i]
+                    dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
+                    if lo + i < last and a >= min_alpha:
+                        d = batch_depth[i]
+                        T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                            q, dx, dy, gauss, a_raw, a, alpha_max, batch_values[i], d, T, behind, behind_d, gC, gC, gD,
+                            gA, T_final)
+                        acc += pair_pose_terms(q, fpx, fpy, g_xy, g_s, g_d, d, cx, cy, dilation)
+                k0 -= lanes
             hi = lo
         add_pose_sums(acc, tile * POSE_ROWS + j // 32, pose_rows)
 

@@ -154,8 +154,8 @@ def assert_gradients_match(got: dict, want: dict, rel: float) -> None:
         assert err <= rel * scale, f"d loss / d {name}: max error {err:.3g} vs scale {scale:.3g}"
 
 
-def _params(seed: int, c: int = 2) -> dict:
-    p = random_scene(seed, n=50, c=c, spread=0.4)
+def _params(seed: int, c: int = 2, n: int = 50) -> dict:
+    p = random_scene(seed, n=n, c=c, spread=0.4)
     p["log_radii"] = p["log_radii"] + 0.5  # larger screen footprints: more pixels per Gaussian
     g = torch.Generator().manual_seed(200 + seed)
     p["quat"] = torch.tensor([1.0, 0.0, 0.0, 0.0]) + 0.05 * torch.randn(4, generator=g)
@@ -409,9 +409,12 @@ def test_cuda_matches_cpu():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
-def test_cuda_staged_matches_per_pixel():
-    """CUDA's two kernel forms (shared-memory batches, the default, and per pixel) agree."""
-    params, loss = _params(6), _loss_fn(6, 2)
+@pytest.mark.parametrize("channels, n", [(0, 50), (2, 50), (0, 1500)])
+def test_cuda_staged_matches_per_pixel(channels, n):
+    """CUDA's two kernel forms (shared-memory batches, the default, and per pixel) agree; with
+    colour alone the staged warps skip the Gaussians that reach none of their pixels (1500
+    Gaussians: several batches a tile, pixels that terminate)."""
+    params, loss = _params(6, c=channels, n=n), _loss_fn(6, channels)
     params = {k: v.cuda() for k, v in params.items()}
     results = {}
     for staged in (True, False):
@@ -421,12 +424,13 @@ def test_cuda_staged_matches_per_pixel():
         out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, settings)
         cpu_out = type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])
         loss(cpu_out).backward()
-        results[staged] = (cpu_out, {k: v.grad.cpu() for k, v in ps.items()})
+        results[staged] = (cpu_out, {k: (v.grad if v.grad is not None else torch.zeros_like(v)).cpu() for k, v in ps.items()})
     for name in FIELDS:
         assert torch.allclose(getattr(results[True][0], name), getattr(results[False][0], name), atol=1e-5), name
     for name in PARAMS:
         a, b = results[True][1][name], results[False][1][name]
-        assert (a - b).abs().max() <= 1e-4 * (b.abs().max() + 1e-12), name
+        if b.numel():  # no feature channels: an empty gradient
+            assert (a - b).abs().max() <= 1e-4 * (b.abs().max() + 1e-12), name
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
