@@ -145,6 +145,8 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     # for colour alone: tracking's renders and most of mapping's. With the feature channels the
     # loop that skips costs the forward 50 registers (70 -> 121 at 3 + 16, three blocks per SM
     # to two) and the colour-geometry backward one block per SM, so they keep walking every one.
+    # (The pose-only backward always skips: tracking's semantic stage, its only feature build,
+    # stays at one block per SM either way, 141 registers walking every one, 145 skipping.)
     warp_skip = num_channels <= 3
     # the pose backward: 12 sums per thread, one row per 32 threads of a tile (a CUDA warp)
     vecS = pose_sum_vector(scalar)
@@ -294,6 +296,33 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                 wp.atomic_add(grad_opacity, g, s)
 
     @wp.func(module=func_module)
+    def backward_pair(
+        q: vec4, opacity: scalar, val: vecF, d: scalar, g: int, before_last: bool, fpx: scalar, fpy: scalar,
+        min_alpha: scalar, alpha_max: scalar, want_appearance: int,
+        T: scalar, behind: vecG, behind_d: scalar, gC: vecF, gG: vecG, gD: scalar, gA: scalar, T_final: scalar,
+        grad_xy: wp.array2d(dtype=scalar), grad_sigma: wp.array2d(dtype=scalar), grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array2d(dtype=scalar),
+    ):
+        """The full backward's step over Gaussian ``g`` at one pixel, walking back to front: its
+        gradients summed over the warp and added (every lane calls it together: a collective),
+        and the pixel's T and sums behind returned. ``before_last``: the Gaussian comes before
+        the pixel's last one used."""
+        dx, dy, gauss, a_raw, a = pair_alpha(q, opacity, fpx, fpy, alpha_max)
+        used = before_last and a >= min_alpha
+        g_val = vecF()
+        g_d = scalar(0.0)
+        g_o = scalar(0.0)
+        g_xy = vec2()
+        g_s = vec2()
+        if used:
+            T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
+                q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(val), d, T, behind, behind_d, gC, gG, gD, gA,
+                T_final)
+        write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
+                             grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+        return T, behind, behind_d
+
+    @wp.func(module=func_module)
     def store_pixel(
         pix: int, acc: vecF, acc_d: scalar, acc_d2: scalar, T: scalar, last: int,
         out_values: wp.array(dtype=vecF), out_depth: wp.array(dtype=scalar), out_depth_sq: wp.array(dtype=scalar),
@@ -435,22 +464,12 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         behind_d = scalar(0.0)
         k = lane_max(last) - 1
         while k >= start:
-            q = sorted_geometry[k]
-            dx, dy, gauss, a_raw, a = pair_alpha(q, sorted_opacity[k], fpx, fpy, alpha_max)
-            used = k < last and a >= min_alpha
-            g_val = vecF()
-            g_d = scalar(0.0)
-            g_o = scalar(0.0)
-            g_xy = vec2()
-            g_s = vec2()
             g = sorted_ids[k]
-            if used:
-                T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                    q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(values[g]), depth[g], T, behind, behind_d,
-                    gC, gG, gD, gA, T_final)
+            T, behind, behind_d = backward_pair(
+                sorted_geometry[k], sorted_opacity[k], values[g], depth[g], g, k < last, fpx, fpy, min_alpha, alpha_max,
+                want_appearance, T, behind, behind_d, gC, gG, gD, gA, T_final,
+                grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             k -= 1
-            write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
-                                 grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
 
     def rasterize_forward_staged(
         first_tile: int,  # this launch's first tile (a CPU render is split among threads)
@@ -505,7 +524,32 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             batch_values = wp.tile_load_indexed(values, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
             batch_depth = wp.tile_load_indexed(depth, indices=ids, shape=(BATCH,), offset=(0,), axis=0, storage="shared")
             count = wp.min(BATCH, end - base)
-            if wp.static(not warp_skip):
+            if wp.static(warp_skip):
+                if lane_any(1 - done) == 0:
+                    count = 0  # every pixel of this warp is done
+                # The warp walks only the Gaussians that reach its pixels: its lanes test 32 of the
+                # batch at once, and the ballot's bits, lowest first, keep the depth order.
+                for k0 in range(0, count, lanes):
+                    m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
+                                    if k0 + lane < count else 0)
+                    while m != 0:
+                        b = lowest_bit(m)
+                        m = clear_bit(m, b)
+                        i = k0 + b
+                        dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
+                        if done == 0 and a >= min_alpha:
+                            T_next = T * (scalar(1.0) - a)
+                            if T_next < t_eps:
+                                done = 1
+                            else:
+                                w = a * T
+                                acc = acc + w * batch_values[i]
+                                d = batch_depth[i]
+                                acc_d += w * d
+                                acc_d2 += w * d * d
+                                T = T_next
+                                last = base + i + 1
+            else:  # the feature builds walk every Gaussian (registers: see warp_skip)
                 if done == 0:
                     for i in range(count):
                         dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
@@ -522,31 +566,6 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                         acc_d2 += w * d * d
                         T = T_next
                         last = base + i + 1
-                count = 0
-            if lane_any(1 - done) == 0:
-                count = 0  # every pixel of this warp is done
-            # The warp walks only the Gaussians that reach its pixels: its lanes test 32 of the
-            # batch at once, and the ballot's bits, lowest first, keep the depth order.
-            for k0 in range(0, count, lanes):
-                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
-                                if k0 + lane < count else 0)
-                while m != 0:
-                    b = lowest_bit(m)
-                    m = clear_bit(m, b)
-                    i = k0 + b
-                    dx, dy, gauss, a_raw, a = pair_alpha(geometry[i], opacity[i], fpx, fpy, alpha_max)
-                    if done == 0 and a >= min_alpha:
-                        T_next = T * (scalar(1.0) - a)
-                        if T_next < t_eps:
-                            done = 1
-                        else:
-                            w = a * T
-                            acc = acc + w * batch_values[i]
-                            d = batch_depth[i]
-                            acc_d += w * d
-                            acc_d2 += w * d * d
-                            T = T_next
-                            last = base + i + 1
             base += BATCH
         if inside:
             store_pixel(p[1] * width + p[0], acc, acc_d, acc_d2, T, last, out_values, out_depth, out_depth_sq,
@@ -609,48 +628,26 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             # as the forward, the warp walks only the Gaussians that reach its pixels (and come
             # before the last one any of them used), highest bit first: back to front
             count = wp.max(0, wp.min(hi, warp_last) - lo)
-            if wp.static(not warp_skip):
+            if wp.static(warp_skip):
+                k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
+                while k0 >= 0:
+                    m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
+                                    if k0 + lane < count else 0)
+                    while m != 0:
+                        b = highest_bit(m)
+                        m = clear_bit(m, b)
+                        i = k0 + b
+                        T, behind, behind_d = backward_pair(
+                            geometry[i], opacity[i], batch_values[i], batch_depth[i], ids[i], lo + i < last, fpx, fpy,
+                            min_alpha, alpha_max, want_appearance, T, behind, behind_d, gC, gG, gD, gA, T_final,
+                            grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
+                    k0 -= lanes
+            else:  # the feature builds walk every Gaussian (registers: see warp_skip)
                 for i in range(count - 1, -1, -1):
-                    q = geometry[i]
-                    dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
-                    used = lo + i < last and a >= min_alpha
-                    g_val = vecF()
-                    g_d = scalar(0.0)
-                    g_o = scalar(0.0)
-                    g_xy = vec2()
-                    g_s = vec2()
-                    g = ids[i]
-                    if used:
-                        T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                            q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
-                            behind, behind_d, gC, gG, gD, gA, T_final)
-                    write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
-                                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
-                count = 0
-            k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
-            while k0 >= 0:
-                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
-                                if k0 + lane < count else 0)
-                while m != 0:
-                    b = highest_bit(m)
-                    m = clear_bit(m, b)
-                    i = k0 + b
-                    q = geometry[i]
-                    dx, dy, gauss, a_raw, a = pair_alpha(q, opacity[i], fpx, fpy, alpha_max)
-                    used = lo + i < last and a >= min_alpha
-                    g_val = vecF()
-                    g_d = scalar(0.0)
-                    g_o = scalar(0.0)
-                    g_xy = vec2()
-                    g_s = vec2()
-                    g = ids[i]
-                    if used:
-                        T, behind, behind_d, g_val, g_d, g_o, g_xy, g_s = pair_backward(
-                            q, dx, dy, gauss, a_raw, a, alpha_max, geometry_part(batch_values[i]), batch_depth[i], T,
-                            behind, behind_d, gC, gG, gD, gA, T_final)
-                    write_pair_gradients(int(used), g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
-                                         grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
-                k0 -= lanes
+                    T, behind, behind_d = backward_pair(
+                        geometry[i], opacity[i], batch_values[i], batch_depth[i], ids[i], lo + i < last, fpx, fpy,
+                        min_alpha, alpha_max, want_appearance, T, behind, behind_d, gC, gG, gD, gA, T_final,
+                        grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
             hi = lo
 
     @wp.func(module=func_module)

@@ -569,8 +569,9 @@ def _pose_backward(st: RasterState, grad_values: wp.array, grad_depth: wp.array,
     device = st.device
     kern, types = st.kernels, st.kernels.types
     pool = st.pool
-    grad = _array(pool, "grad_w2c", 1, types.mat44, device, zero=True)
-    if st.means.shape[0] == 0 or st.capacity == 0:
+    drawn = st.means.shape[0] > 0 and st.capacity > 0
+    grad = _array(pool, "grad_w2c", 1, types.mat44, device, zero=not drawn)  # pose_from_sums writes it whole
+    if not drawn:
         return grad
     K = st.intrinsics
     rows = _array(pool, "pose_rows", st.tiles_x * st.tiles_y * pose_rows_per_tile(st.tile), kern.pose_sums, device,
