@@ -133,6 +133,11 @@ def _scatter_sum_snippet(width: int, ctype: str) -> str:
 
 # The reduce-scatter at each width and precision, spelled out: Warp reads a native function's
 # return type from its source (one decorator, a literal annotation).
+@wp.func_native(_scatter_sum_snippet(8, "float"))
+def lane_scatter_sum_8(x: wp.types.vector(8, wp.float32)) -> wp.float32:
+    ...
+
+
 @wp.func_native(_scatter_sum_snippet(16, "float"))
 def lane_scatter_sum_16(x: wp.types.vector(16, wp.float32)) -> wp.float32:
     ...
@@ -140,6 +145,11 @@ def lane_scatter_sum_16(x: wp.types.vector(16, wp.float32)) -> wp.float32:
 
 @wp.func_native(_scatter_sum_snippet(32, "float"))
 def lane_scatter_sum_32(x: wp.types.vector(32, wp.float32)) -> wp.float32:
+    ...
+
+
+@wp.func_native(_scatter_sum_snippet(8, "double"))
+def lane_scatter_sum_8_float64(x: wp.types.vector(8, wp.float64)) -> wp.float64:
     ...
 
 
@@ -154,11 +164,13 @@ def lane_scatter_sum_32_float64(x: wp.types.vector(32, wp.float64)) -> wp.float6
 
 
 _SCATTER_SUMS = {
+    (8, wp.float32): lane_scatter_sum_8, (8, wp.float64): lane_scatter_sum_8_float64,
     (16, wp.float32): lane_scatter_sum_16, (32, wp.float32): lane_scatter_sum_32,
     (16, wp.float64): lane_scatter_sum_16_float64, (32, wp.float64): lane_scatter_sum_32_float64,
 }
-# the widths lane_scatter_sum takes: mapping's backward packs 3 + C + 6 >= 9 values
-SCATTER_WIDTHS = (16, 32)
+# the widths lane_scatter_sum takes: mapping's backward packs 3 + C + 6 >= 9 values (colour
+# alone: 8 of them scattered, the ninth summed on its own; kernels/rasterize.py)
+SCATTER_WIDTHS = (8, 16, 32)
 
 
 def lane_scatter_sum(width: int, scalar=wp.float32):
@@ -166,7 +178,8 @@ def lane_scatter_sum(width: int, scalar=wp.float32):
     warp's 32 lanes of ``x[l % width]``.
 
     One call sums ``width`` values, each lane receiving one of the totals (a reduce-scatter), with
-    ``width + 4 - log2(width)`` shuffles: 31 for 32 values where ``lane_sum`` on each needs 160.
+    ``width + 4 - log2(width)`` shuffles: 31 for 32 values where ``lane_sum`` on each needs 160,
+    and ``width - 1`` exchanges of two selects and an add each.
     On the CPU it returns ``x[0]`` (one thread, one lane)."""
     if (width, scalar) not in _SCATTER_SUMS:
         raise ValueError(f"lane_scatter_sum: width must be one of {SCATTER_WIDTHS} and scalar wp.float32 or "

@@ -138,7 +138,10 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     # reduce-scatter while they fit a warp's lanes (kernels/lanes.py)
     packed_count = num_channels + 6
     wide = packed_count > 32
-    scatter_width = min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
+    # colour alone packs 9: a width-8 scatter and one butterfly sum for the opacity take 14
+    # shuffles, 14 selects and 14 adds per Gaussian and warp where a width-16 one takes 16, 30, 16
+    opacity_apart = packed_count == 9
+    scatter_width = 8 if opacity_apart else min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
     vecP = wp.types.vector(length=scatter_width, dtype=scalar)
     scatter_all = lane_scatter_sum(scatter_width, scalar)
     # The staged kernels' warps skip the Gaussians that reach none of their pixels (``warp_rect``)
@@ -282,8 +285,14 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             packed[NUM_CHANNELS + 2] = g_xy[1]
             packed[NUM_CHANNELS + 3] = g_s[0]
             packed[NUM_CHANNELS + 4] = g_s[1]
-            packed[NUM_CHANNELS + 5] = g_o
-            s = scatter_all(packed)
+            if wp.static(opacity_apart):  # lanes 0..7 by the scatter, lane 8 the opacity's own sum
+                s = scatter_all(packed)
+                o = lane_sum(g_o)
+                if lane == NUM_CHANNELS + 5:
+                    s = o
+            else:
+                packed[NUM_CHANNELS + 5] = g_o
+                s = scatter_all(packed)
             if lane < NUM_CHANNELS:
                 wp.atomic_add(grad_vals, g, lane, s)
             elif lane == NUM_CHANNELS:

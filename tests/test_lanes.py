@@ -88,4 +88,4 @@ def test_cuda_scatter_sum_gives_lane_l_the_sum_of_value_l(width, scalar):
 
 def test_scatter_sum_rejects_other_widths():
     with pytest.raises(ValueError, match="width"):
-        lane_scatter_sum(8)
+        lane_scatter_sum(4)
