@@ -31,6 +31,7 @@ Two forms of the same two kernels, sharing the per-pair arithmetic (``pair_alpha
   On the CPU it needs ``wp.config.enable_cpu_blocks`` (the tests run it that way).
 """
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -176,13 +177,19 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         return wp.vec4i(x0, y0, x0 + 7, y0 + 3)
 
     @wp.func(module=func_module)
-    def reaches_rect(q: vec4, opacity: scalar, rect: wp.vec4i, min_alpha: scalar):
-        """1 when the Gaussian (u, v, 1/sx, 1/sy) may reach min_alpha at a pixel of ``rect`` (the
-        binning's test with its margin: never false where a pixel would draw it), else 0."""
+    def batch_hits(geometry: Any, opacity: Any, k0: int, count: int, rect: wp.vec4i, min_alpha: scalar):
+        """Bit b set when the batch's Gaussian k0 + b (of ``count``; the staged kernels' shared
+        tiles) may reach min_alpha at a pixel of ``rect``: the warp's lanes test 32 at once with
+        the binning's test and its margin (never false where a pixel would draw it). A
+        collective: every lane calls it together."""
+        lane = lane_index()
         hit = 0
-        if rect_touched(q[0], q[1], q[2], q[3], alpha_extent_sq(opacity, min_alpha), rect[0], rect[1], rect[2], rect[3]):
-            hit = 1
-        return hit
+        if k0 + lane < count:
+            q = geometry[k0 + lane]
+            if rect_touched(q[0], q[1], q[2], q[3], alpha_extent_sq(opacity[k0 + lane], min_alpha), rect[0], rect[1],
+                            rect[2], rect[3]):
+                hit = 1
+        return lane_ballot(hit)
 
     @wp.func(module=func_module)
     def pair_alpha(q: vec4, opacity: scalar, fpx: scalar, fpy: scalar, alpha_max: scalar):
@@ -520,7 +527,6 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         if not inside:
             done = 1
         base = start
-        lane = lane_index()
         lanes = lane_count()
         rect = warp_rect(p)
         while base < end:
@@ -539,8 +545,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                 # The warp walks only the Gaussians that reach its pixels: its lanes test 32 of the
                 # batch at once, and the ballot's bits, lowest first, keep the depth order.
                 for k0 in range(0, count, lanes):
-                    m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
-                                    if k0 + lane < count else 0)
+                    m = batch_hits(geometry, opacity, k0, count, rect, min_alpha)
                     while m != 0:
                         b = lowest_bit(m)
                         m = clear_bit(m, b)
@@ -622,7 +627,6 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         behind = vecG()
         behind_d = scalar(0.0)
         hi = wp.tile_max(wp.tile(last))[0]
-        lane = lane_index()
         lanes = lane_count()
         rect = warp_rect(p)
         warp_last = lane_max(last)
@@ -640,8 +644,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             if wp.static(warp_skip):
                 k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
                 while k0 >= 0:
-                    m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
-                                    if k0 + lane < count else 0)
+                    m = batch_hits(geometry, opacity, k0, count, rect, min_alpha)
                     while m != 0:
                         b = highest_bit(m)
                         m = clear_bit(m, b)
@@ -777,7 +780,6 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         behind_d = scalar(0.0)
         acc = vecS()
         hi = wp.tile_max(wp.tile(last))[0]
-        lane = lane_index()
         lanes = lane_count()
         rect = warp_rect(p)
         warp_last = lane_max(last)
@@ -791,8 +793,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             count = wp.max(0, wp.min(hi, warp_last) - lo)
             k0 = ((count - 1) // lanes) * lanes if count > 0 else -1
             while k0 >= 0:
-                m = lane_ballot(reaches_rect(geometry[k0 + lane], opacity[k0 + lane], rect, min_alpha)
-                                if k0 + lane < count else 0)
+                m = batch_hits(geometry, opacity, k0, count, rect, min_alpha)
                 while m != 0:
                     b = highest_bit(m)
                     m = clear_bit(m, b)
