@@ -434,9 +434,12 @@ def test_cuda_staged_matches_per_pixel(channels, n):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
-@pytest.mark.parametrize("seed", [0, 1])
-def test_cuda_gradients_match_reference(seed):
-    params, loss = _params(seed), _loss_fn(seed, 2)
+@pytest.mark.parametrize("seed, channels", [(0, 2), (1, 2), (0, 0), (1, 0)])
+def test_cuda_gradients_match_reference(seed, channels):
+    """CUDA's backward against the float64 reference: with 2 feature channels (a width-16
+    reduce-scatter of the per-Gaussian sums) and colour alone (width 8 and the opacity apart,
+    the warps skipping what misses their pixels: mapping's iterations)."""
+    params, loss = _params(seed, c=channels), _loss_fn(seed, channels)
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
 
     ps = {k: v.detach().cuda().requires_grad_(True) for k, v in params.items()}
