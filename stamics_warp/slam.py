@@ -26,7 +26,7 @@ from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
 from stamics_warp.mapping import LateTarget, SemanticLoss, budget_views, densify, initial_map, map_budget, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, release_cached, reset_peaks
-from stamics_warp.render import check_render_inputs, render_map
+from stamics_warp.render import RenderSettings, check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
 from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, check_run_folder
 from stamics_warp.semantics.codes import InstanceCodes
@@ -93,25 +93,34 @@ def with_assumed_camera(cfg: SLAMConfig, ds: RGBDDataset) -> SLAMConfig:
     return replace(cfg, data=data)
 
 
-def warm_up(cfg: SLAMConfig, device: torch.device) -> float:
+def run_settings(cfg: SLAMConfig) -> RenderSettings:
+    """The render settings of a run: the config's, the semantic loss moving the geometry or not."""
+    return replace(cfg.render.settings(), feature_geometry_grad=cfg.semantics.geometry_grad)
+
+
+def warm_up(cfg: SLAMConfig, device: torch.device, semantic_stride: int = 1) -> float:
     """Pay the run's one-off start-up costs before its first frame. Returns their seconds.
 
-    One tracking and one mapping iteration on a tiny synthetic wall load (compiling them on a
+    A few tracking and mapping iterations on a tiny synthetic wall load (compiling them on a
     first run) the Warp modules the loop launches, import what ``torch.optim.Adam`` imports on
     first use (torch._dynamo: 2.5 s on the 2-core CPU VM) and start the CUDA libraries, so that
-    frame 0's time is its own work, as a later frame's is. Touches no state of the run.
+    frame 0's time is its own work, as a later frame's is. Every kind of iteration the run has
+    runs here: mapping with and without the semantic term (each its own backward kernel), the
+    semantic pass at the run's ``semantic_stride`` (SemanticLoss.stride), the consistency
+    iterations; a kind left out had its kernels compiled during frame 0 (0.5-0.9 s on an H100).
+    Touches no state of the run.
     """
     t0 = time.perf_counter()
-    size = 16
+    size = 16 * max(1, semantic_stride)  # the strided semantic pass renders size / stride pixels across
     K = Intrinsics(fx=size, fy=size, cx=size / 2, cy=size / 2, width=size, height=size)
     rgb = torch.full((size, size, 3), 0.5, device=device)  # [H, W, 3]
     depth = torch.ones(size, size, device=device)  # [H, W]
     w2c = torch.eye(4, device=device)
-    settings = cfg.render.settings()
+    settings = run_settings(cfg)  # the run's kernels, not the config's defaults
     sc = cfg.semantics
     channels = sc.channels if sc.enabled else 0
     gmap = initial_map(rgb, depth, w2c, K, cfg.init, channels)
-    track_frame(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=1, coarse_iters=min(cfg.tracking.coarse_iters, 1)),
+    track_frame(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=3, coarse_iters=min(cfg.tracking.coarse_iters, 1)),
                 settings)
     densify(gmap, rgb, depth, w2c, K, cfg.densify, cfg.init, settings)
     semantics = None
@@ -119,13 +128,19 @@ def warm_up(cfg: SLAMConfig, device: torch.device) -> float:
     if channels:
         codes = InstanceCodes(channels)
         codes.add([1])
-        semantics = SemanticLoss(codes, sc.map_weight, sc.consistency_weight, sc.silhouette_threshold, 1)
+        # every 2nd iteration semantic: iterations 0 and 2 with the term, 1 and 3 without (eager, then captured)
+        semantics = SemanticLoss(codes, sc.map_weight, sc.consistency_weight, sc.silhouette_threshold, 2,
+                                 max(1, semantic_stride))
         target = SemanticTarget(torch.ones(size, size, dtype=torch.int64, device=device), updated=True)
         if sc.tracking_weight > 0:
             refine_with_semantics(gmap, rgb, depth, K, w2c, replace(cfg.tracking, iters=1), settings,
                                   SemanticTrackingTarget(codes.encode(target.ids), target.ids > 0, sc.tracking_weight))
-    map_frames(gmap, [Keyframe(0, w2c, rgb, depth, target)], K, replace(cfg.mapping, iters=2), settings,
-               torch.Generator().manual_seed(0), semantics=semantics)
+    frame = Keyframe(0, w2c, rgb, depth, target)
+    generator = torch.Generator().manual_seed(0)
+    map_frames(gmap, [frame], K, replace(cfg.mapping, iters=4), settings, generator, semantics=semantics)
+    if semantics is not None and sc.consistency and sc.consistency_iters > 0:
+        map_frames(gmap, [frame], K, replace(cfg.mapping, iters=2), settings, generator, semantics=semantics,
+                   in_order=True, features_only=not sc.geometry_grad)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     return time.perf_counter() - t0
@@ -294,7 +309,7 @@ def run_slam(
         state.data = identity
     plan.apply()  # every check passed: now the previous run's files may go
     up = state.up if state is not None and state.up is not None else dataset_up(ds)
-    settings = replace(cfg.render.settings(), feature_geometry_grad=cfg.semantics.geometry_grad)
+    settings = run_settings(cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     if state is not None:
         gen.set_state(state.rng_state)
@@ -309,13 +324,14 @@ def run_slam(
     # overlapped: the front end's host work runs while the GPU runs the frame's first mapping iterations
     overlapped = (semantics is not None and cfg.semantics.overlapped_on(device) and cfg.semantics.tracking_weight == 0)
 
+    sc = cfg.semantics
+    semantic_stride = sc.frontend_factor(K.width) if sc.resolution is SemanticResolution.FRONTEND else 1
+
     def semantic_loss() -> SemanticLoss | None:
         if semantics is None:
             return None
-        sc = cfg.semantics
-        stride = sc.frontend_factor(K.width) if sc.resolution is SemanticResolution.FRONTEND else 1
         return SemanticLoss(semantics.codes, sc.map_weight, sc.consistency_weight if sc.consistency else 0.0,
-                            sc.silhouette_threshold, sc.mapping_every, stride)
+                            sc.silhouette_threshold, sc.mapping_every, semantic_stride)
 
     def held_frame(i: int) -> Keyframe:
         """A processed frame rebuilt from the dataset (resuming)."""
@@ -347,7 +363,7 @@ def run_slam(
             if kf.index not in keyframe_set:
                 semantics.release(kf.index)
 
-    startup_s = warm_up(cfg, device)
+    startup_s = warm_up(cfg, device, semantic_stride)
     reset_peaks(device)
     bar = tqdm(total=n_frames, initial=state.next_frame if state else 0, desc="SLAM", unit="frame", disable=not progress,
                dynamic_ncols=True)

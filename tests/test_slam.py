@@ -3,7 +3,11 @@ outputs, and failure modes."""
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +92,39 @@ def test_warm_up_leaves_the_global_random_stream_alone(small_scene):
     before = torch.get_rng_state()
     assert warm_up(cfg, torch.device("cpu")) > 0
     assert torch.equal(torch.get_rng_state(), before)
+
+
+# Run in a process of its own: Warp loads a module once per process, so in the test process a
+# kernel an earlier test launched would not show up as loaded whatever warm_up does.
+WARM_UP_PROBE = textwrap.dedent("""
+    import sys
+    from stamics_warp import slam
+    from stamics_warp.config import load_config
+
+    warm_up = slam.warm_up
+
+    def marked(*args):
+        seconds = warm_up(*args)
+        print("WARM-UP DONE", flush=True)
+        return seconds
+
+    slam.warm_up = marked
+    slam.run_slam(load_config("default", sys.argv[2:]), sys.argv[1], progress=False, stop_after=3)
+""")
+
+
+def test_warm_up_loads_every_kernel_the_run_launches(small_scene, tmp_path):
+    # frame 0 compiled what warm_up had left out: the semantic backward without the geometry's
+    # gradients (semantics.geometry_grad off) and the strided semantic pass (0.5-0.9 s on an H100)
+    keys = [f"data.root={small_scene}", *SCENE_KEYS, "device=cpu", "mapping.iters=6", "render.cpu_threads=1",
+            "output.export_usd=false"]
+    env = {**os.environ, "STAMICS_WARP_VERBOSE": "1"}  # Warp prints a line for every module it loads
+    done = subprocess.run([sys.executable, "-c", WARM_UP_PROBE, str(tmp_path / "run"), *keys], capture_output=True,
+                          text=True, timeout=600, cwd=Path(__file__).resolve().parents[1], env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    before, marker, after = done.stdout.partition("WARM-UP DONE")
+    assert marker and re.search(r"load on device", before), done.stdout[-3000:]  # the probe sees loads
+    assert not re.findall(r"^Module .*load on device.*$", after, flags=re.M), after
 
 
 def test_resume_gives_the_same_result(small_scene, full_run, tmp_path):
