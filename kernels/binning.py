@@ -19,14 +19,32 @@ import warp as wp
 from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import make_footprint_funcs
 
-# Depth enters the low 32 bits of the sort key quantised to 2^-20 m (about 1 micrometre) over
-# [0, 4096) m; the tile id takes the bits above. Depths from 4096 m on all get the largest code,
-# 2^32 - 1, and keep the order of their Gaussians' indices among themselves. The clamp is on the
-# integer: the float nearest 2^32 - 1 is 2^32 in float32, a code that would carry into the tile
-# bits and bin the Gaussian into another tile (drawn twice there, missing from its own).
-DEPTH_KEY_SCALE = wp.constant(1048576.0)
-DEPTH_CODE_LIMIT = wp.constant(4294967296.0)  # 2^32, exact in float32: the float clamp before the int conversion
-DEPTH_CODE_MAX = wp.constant(wp.int64(4294967295))  # 2^32 - 1, the largest code that stays out of the tile bits
+# The sort key is an int32: the tile id in the bits above ``depth_bits``, a depth code below,
+# 31 bits in all (the sort orders int32 keys as signed: the sign bit stays clear). Half the bytes
+# of a 64-bit key and 4 radix passes instead of 6 at 1200x680 (3,225 tiles: 12 tile bits, 19 depth
+# bits). The depth code is piecewise linear in depth: DEPTH_EXP_BITS bits of the power of two
+# below it (2^-8 m to 2^24 m, the near plane being 0.01 m) and the rest an equal split of that
+# octave, a relative step of 2^-(depth_bits - 5): 0.18 mm at 3 m with 19 bits. Depths nearer than
+# 2^-8 m share code 0, from 2^24 m on the largest; equal codes keep their Gaussians' index order.
+MAX_KEY_BITS = 31
+DEPTH_EXP_BITS = wp.constant(5)
+DEPTH_EXP_MIN = wp.constant(-8)
+DEPTH_NEAREST = wp.constant(0.00390625)  # 2^-8 m
+DEPTH_FARTHEST = wp.constant(16777216.0)  # 2^24 m
+MIN_DEPTH_BITS = 16  # a relative step of 2^-11: 1.5 mm at 3 m
+PAD_KEY = 2**MAX_KEY_BITS - 1  # the padding tile 2^tile_bits - 1 and the largest depth code: after every real key
+
+
+def key_bits(num_tiles: int) -> tuple[int, int]:
+    """(tile bits, depth bits) of the sort keys of a render over ``num_tiles`` tiles: the tile ids
+    stop below 2^tile_bits - 1 (the padding key's tile), the depth takes the rest of 31 bits."""
+    tile_bits = max(1, num_tiles.bit_length())  # ceil(log2(num_tiles + 1))
+    depth_bits = MAX_KEY_BITS - tile_bits
+    if depth_bits < MIN_DEPTH_BITS:
+        raise ValueError(f"an image of {num_tiles:,} tiles is too large for the rasterizer's sort keys "
+                         f"(at most {2 ** (MAX_KEY_BITS - MIN_DEPTH_BITS) - 1:,} tiles): use a larger "
+                         "RenderSettings.tile_size or a smaller image")
+    return tile_bits, depth_bits
 
 
 @wp.func
@@ -39,8 +57,8 @@ def num_overlaps(inclusive: wp.array(dtype=wp.int32), n: int):
 def pad_tile_keys(
     inclusive: wp.array(dtype=wp.int32),  # [N]
     n: int,
-    pad_key: wp.int64,  # sorts after every real key
-    keys: wp.array(dtype=wp.int64),  # [2 capacity]
+    pad_key: wp.int32,  # sorts after every real key
+    keys: wp.array(dtype=wp.int32),  # [2 capacity]
     peak: wp.array(dtype=wp.int32),  # [1] largest M seen by the budget
 ):
     k = wp.tid()
@@ -53,10 +71,11 @@ def pad_tile_keys(
 
 @wp.kernel
 def tile_ranges_from_keys(
-    keys: wp.array(dtype=wp.int64),  # [>= capacity] sorted
+    keys: wp.array(dtype=wp.int32),  # [>= capacity] sorted
     inclusive: wp.array(dtype=wp.int32),  # [N]
     n: int,
     capacity: int,
+    depth_bits: int,
     tile_start: wp.array(dtype=wp.int32),  # [tiles] first sorted key of the tile, zeroed
     tile_end: wp.array(dtype=wp.int32),  # [tiles] one past the last, zeroed
 ):
@@ -65,21 +84,37 @@ def tile_ranges_from_keys(
     num_keys = wp.min(num_overlaps(inclusive, n), capacity)
     if k >= num_keys:
         return
-    tile = int(keys[k] >> wp.int64(32))
+    tile = keys[k] >> depth_bits
     if k == 0:
         tile_start[tile] = k
-    elif int(keys[k - 1] >> wp.int64(32)) != tile:
+    elif keys[k - 1] >> depth_bits != tile:
         tile_start[tile] = k
     if k == num_keys - 1:
         tile_end[tile] = k + 1
-    elif int(keys[k + 1] >> wp.int64(32)) != tile:
+    elif keys[k + 1] >> depth_bits != tile:
         tile_end[tile] = k + 1
 
 
 @wp.func
-def depth_code(depth: float):
-    """The sort key's depth bits: depth quantised to 2^-20 m, clamped to [0, 2^32 - 1]."""
-    return wp.min(wp.int64(wp.clamp(depth * DEPTH_KEY_SCALE, 0.0, DEPTH_CODE_LIMIT)), DEPTH_CODE_MAX)
+def depth_code(depth: wp.float32, bits: int):
+    """The sort key's ``bits`` depth bits (see DEPTH_EXP_BITS above): non-decreasing in depth."""
+    if not (depth >= DEPTH_NEAREST):  # NaN too
+        return 0
+    if depth >= DEPTH_FARTHEST:
+        return (1 << bits) - 1
+    # the octave [2^e, 2^(e + 1)) holding depth: log2 may round across a power of two, so the
+    # estimate is checked against the powers themselves (the same float for every Gaussian)
+    e = wp.clamp(int(wp.floor(wp.log2(depth))), DEPTH_EXP_MIN, DEPTH_EXP_MIN + (1 << DEPTH_EXP_BITS) - 1)
+    if depth < wp.pow(2.0, float(e)):
+        e -= 1
+    elif depth >= wp.pow(2.0, float(e + 1)):
+        e += 1
+    e = wp.clamp(e, DEPTH_EXP_MIN, DEPTH_EXP_MIN + (1 << DEPTH_EXP_BITS) - 1)
+    mantissa_bits = bits - DEPTH_EXP_BITS
+    # a product with a positive constant keeps the order of the depths (a quotient might not)
+    fraction = depth * wp.pow(2.0, float(-e)) - 1.0
+    mantissa = wp.clamp(int(fraction * float(1 << mantissa_bits)), 0, (1 << mantissa_bits) - 1)
+    return ((e - DEPTH_EXP_MIN) << mantissa_bits) | mantissa
 
 
 @functools.lru_cache(maxsize=None)
@@ -106,7 +141,8 @@ def make_binning_kernels(scalar=wp.float32):
         tile_size: int,
         min_alpha: scalar,
         capacity: int,
-        keys: wp.array(dtype=wp.int64),  # [2 capacity] (radix sort scratch doubles it)
+        depth_bits: int,
+        keys: wp.array(dtype=wp.int32),  # [2 capacity] (radix sort scratch doubles it)
         values: wp.array(dtype=wp.int32),  # [2 capacity]
     ):
         i = wp.tid()
@@ -117,14 +153,13 @@ def make_binning_kernels(scalar=wp.float32):
         c = xy[i]
         s = inv_sigma[i]
         ext2 = alpha_extent_sq(opacity[i], min_alpha)  # as project_gaussians computed it
-        dq = depth_code(wp.float32(depth[i]))
+        dq = depth_code(wp.float32(depth[i]), depth_bits)
         k = inclusive[i] - n
         for ty in range(rect[1], rect[3]):
             for tx in range(rect[0], rect[2]):
                 if tile_touched(c[0], c[1], s[0], s[1], ext2, tx, ty, tile_size):
                     if k >= 0 and k < capacity:
-                        tile = wp.int64(ty * tiles_x + tx)
-                        keys[k] = (tile << wp.int64(32)) | dq
+                        keys[k] = ((ty * tiles_x + tx) << depth_bits) | dq
                         values[k] = i
                     k += 1
 

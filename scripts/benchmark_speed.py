@@ -29,6 +29,7 @@ from stamics_warp.atomic import write_text  # noqa: E402
 COLUMNS = [("ate_rmse_cm", "ATE RMSE cm", 3), ("psnr_db", "PSNR dB", 2), ("splatam_psnr_db", "PSNR dB (SplaTAM's frames)", 2),
            ("depth_l1_cm", "depth L1 cm", 2), ("semantic_agreement", "agreement with S_updated", 3),
            ("seconds_per_frame", "s/frame", 3), ("seconds_per_frame_after_first", "after frame 0", 3),
+           ("first_frame_seconds", "frame 0 s", 2), ("startup_seconds", "start-up s", 1),
            ("tracking_seconds_per_frame", "tracking s/frame", 3), ("tracking_iters_mean", "tracking iters", 1),
            ("mapping_seconds_per_frame", "mapping s/frame", 3), ("semantics_seconds_per_frame", "semantics s/frame", 3)]
 

@@ -27,7 +27,7 @@ import warp as wp
 
 from stamics_warp.camera import Intrinsics, validate_pose
 from stamics_warp.kernels.elementwise import make_accumulate_kernel, make_one_minus
-from stamics_warp.kernels.binning import make_binning_kernels, pad_tile_keys, tile_ranges_from_keys
+from stamics_warp.kernels.binning import PAD_KEY, key_bits, make_binning_kernels, pad_tile_keys, tile_ranges_from_keys
 from stamics_warp.kernels.precision import float_types
 from stamics_warp.kernels.projection import POSE_GRAD_SLOTS, make_projection_kernels, pose_sum_vector
 from stamics_warp.kernels.rasterize import (make_pose_backward_kernel, make_rasterize_kernels, pose_rows_per_tile,
@@ -50,7 +50,9 @@ class RenderSettings:
         check_inputs: validate shapes, devices and finiteness (one host sync); the SLAM loop
             turns it off inside its optimisation loops after checking once.
         tile_size: tile edge in pixels; None picks 16 on CUDA (one thread block per tile) and 4
-            on the CPU, where Warp runs a launch on one thread and shorter per-tile lists win.
+            on the CPU, where Warp runs a launch on one thread and shorter per-tile lists win (8 or
+            16 where 4 would make 4,096 tiles or more, 600x340 and 1200x680: the sort keys' depth
+            code keeps 19 bits, kernels/binning.py).
             On CUDA a tile must fill whole 32-thread warps (8, 16, 24 or 32).
         staged: composite with the shared-memory kernels (kernels/rasterize.py: the block loads
             each batch of the tile's Gaussians once for all its pixels); None picks them on CUDA
@@ -90,14 +92,22 @@ class RenderSettings:
         if not self.screen_dilation >= 0.0:
             raise ValueError(f"RenderSettings.screen_dilation must be >= 0, got {self.screen_dilation}")
 
-    def tile_for(self, device: str) -> int:
+    def tile_for(self, device: str, width: int = 0, height: int = 0) -> int:
+        """The tile edge a render of ``width`` x ``height`` pixels (0: not known) uses on ``device``."""
         if self.tile_size is not None:
             if device.startswith("cuda") and (self.tile_size * self.tile_size) % 32 != 0:
                 # the backward's warp collectives need every 32-thread warp of a block full
                 raise ValueError(f"RenderSettings.tile_size on CUDA must fill whole warps (tile_size^2 a multiple "
                                  f"of 32: 8, 16, 24 or 32), got {self.tile_size}")
             return self.tile_size
-        return 16 if device.startswith("cuda") else 4
+        if device.startswith("cuda"):
+            return 16
+        # the CPU's small tiles, grown where they would leave the sort keys' depth fewer than 19
+        # bits (kernels/binning.py; 1200x680 in 4-pixel tiles is 51,000 tiles): the image is the same
+        for tile in (4, 8):
+            if -(-width // tile) * -(-height // tile) < 2**12:
+                return tile
+        return 16
 
     def staged_for(self, device: str) -> bool:
         on_cuda = device.startswith("cuda")
@@ -211,11 +221,12 @@ class RasterState:
         self.settings = settings
         self.num_channels = num_channels
         self.device = device
-        self.tile = settings.tile_for(device)
+        self.tile = settings.tile_for(device, intrinsics.width, intrinsics.height)
         self.staged = settings.staged_for(device)
         self.threads = 1 if self.staged else settings.threads_for(device)  # the staged form: one launch, as on CUDA
         self.tiles_x = (intrinsics.width + self.tile - 1) // self.tile
         self.tiles_y = (intrinsics.height + self.tile - 1) // self.tile
+        self.tile_bits, self.depth_bits = key_bits(self.tiles_x * self.tiles_y)  # of the int32 sort keys
         self.capacity = 0  # room for Gaussian-tile intersections (>= their number unless a budget overflowed)
         self.pool: dict[str, wp.array] | None = None  # the series' shared arrays (IntersectionBudget.buffers)
 
@@ -388,17 +399,15 @@ def raster_forward(
     st.capacity = capacity
     st.sorted_ids = _array(pool, "sorted_ids", max(2 * capacity, 1), wp.int32, device, zero=False)
     if capacity > 0:
-        keys = _array(pool, "keys", 2 * capacity, wp.int64, device, zero=False)
+        keys = _array(pool, "keys", 2 * capacity, wp.int32, device, zero=False)
         wp.launch(kern.emit_tile_keys, dim=n, inputs=[st.depth, st.xy, st.inv_sigma, st.opacity, st.tile_rect, st.tile_count,
-                                                 inclusive, st.tiles_x, st.tile, settings.min_alpha, capacity],
+                                                 inclusive, st.tiles_x, st.tile, settings.min_alpha, capacity, st.depth_bits],
                   outputs=[keys, st.sorted_ids], device=device, record_tape=False)
-        tile_bits = max(1, math.ceil(math.log2(num_tiles + 1)))
         if budget is not None:
-            pad_key = (((1 << tile_bits) - 1) << 32) | 0xFFFFFFFF  # tile ids stop below 2^tile_bits - 1
-            wp.launch(pad_tile_keys, dim=capacity, inputs=[inclusive, n, pad_key], outputs=[keys, budget._peak],
+            wp.launch(pad_tile_keys, dim=capacity, inputs=[inclusive, n, PAD_KEY], outputs=[keys, budget._peak],
                       device=device, record_tape=False)
-        wp.utils.radix_sort_pairs(keys, st.sorted_ids, capacity, 0, 32 + tile_bits)
-        wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity],
+        wp.utils.radix_sort_pairs(keys, st.sorted_ids, capacity, 0, st.tile_bits + st.depth_bits)
+        wp.launch(tile_ranges_from_keys, dim=capacity, inputs=[keys, inclusive, n, capacity, st.depth_bits],
                   outputs=[st.tile_start, st.tile_end], device=device, record_tape=False)
     st.sorted_geometry = _array(pool, "sorted_geometry", max(capacity, 1), types.vec4, device, zero=False)
     st.sorted_opacity = _array(pool, "sorted_opacity", max(capacity, 1), scalar, device, zero=False)

@@ -8,7 +8,8 @@
   error, also from ``gradgradcheck``);
 - mixed precisions are refused;
 - empty scenes of any tensor layout render the background with zero gradients;
-- depths from 4096 m on saturate the sort key instead of carrying into its tile bits.
+- far depths (4 km to 10^6 km) sort behind the near ones, once in each of their tiles: the depth
+  code saturates (from 2^24 m) instead of carrying into the key's tile bits.
 
 The scenes are tiny (16x12 pixels, 4x3 tiles of 4 px, four Gaussians), and the tests share as
 few kernel builds as they can (float64: the 5-channel per-pixel kernels at the CPU's tile of 4,
@@ -356,10 +357,10 @@ def _assert_matches_reference(scene: dict, budget=None):
 
 @pytest.mark.parametrize("depth", [4096.0, 5000.0, 1e5, 1e9])
 def test_a_gaussian_beyond_4096_m_is_drawn_once_in_each_of_its_tiles(depth):
-    """Past 2^32 quantisation steps (4096 m) the depth code used to carry into the tile id: the
-    far Gaussian went to the wrong tiles (drawn twice in one, missing from another). Now every
-    tile holds it once and last, and the render is the reference's, also through a budget's
-    padded sort (whose padding key must still sort after it)."""
+    """Past 2^32 quantisation steps (4096 m) a former depth code carried into the tile id: the
+    far Gaussian went to the wrong tiles (drawn twice in one, missing from another). Every tile
+    holds it once and last, and the render is the reference's, also through a budget's padded
+    sort (whose padding key must still sort after it); 10^9 m saturates today's code."""
     scene = _with_far([depth])
     far = scene["means"].shape[0] - 1
     lists = _tile_lists(scene)
@@ -376,9 +377,8 @@ def test_a_gaussian_beyond_4096_m_is_drawn_once_in_each_of_its_tiles(depth):
 
 
 def test_far_gaussians_leave_the_near_ones_order_unchanged():
-    """With far Gaussians (5 km and 100 km, whose codes both saturate: among themselves they keep
-    their index order, here their depth order) every tile lists the near Gaussians in the
-    order it lists them without the far ones, and the far ones after them."""
+    """With far Gaussians (5 km and 100 km) every tile lists the near Gaussians in the order it
+    lists them without the far ones, and the far ones after them, in their depth order."""
     scene = _with_far([5000.0, 1e5])
     n_near = scene["means"].shape[0] - 2
     with_far = _tile_lists(scene)

@@ -28,13 +28,16 @@ def test_decoded_instances_match_ground_truth(semantic_run, small_scene):  # noq
     m = semantic_run.metrics
     # the map's decoded instance renders against the generated scene's instance images
     # 96x72 pixels: slivers at the border (1-2 px wide) are most of what the map misses (the demo
-    # scene, docs/semantics.md, reaches 0.98 with these masks)
-    assert m["semantic_miou"] > 0.75, m
-    assert m["semantic_consistency"] >= 0.9, m
+    # scene, docs/semantics.md, reaches 0.98 with these masks). The bounds sit below the run's
+    # spread: perturbations that change nothing but the last bits of sums (1-3 render threads,
+    # a learning rate x (1 + 1e-6), the sort keys' depth code) gave mIoU 0.742-0.776, class mIoU
+    # 0.721-0.786 and consistency 0.889-0.944 over 11 runs (docs/benchmarks.md, 2026-12-25)
+    assert m["semantic_miou"] > 0.70, m
+    assert m["semantic_consistency"] >= 0.85, m
     assert m["semantic_agreement"] > 0.95, m
     assert m["semantic_gt_instances"] >= 2
     # the class-level mIoU semantic SLAM papers report: classes through the labels each instance covers
-    assert m["semantic_gt_classes"] >= 2 and m["semantic_class_miou"] > 0.75, m
+    assert m["semantic_gt_classes"] >= 2 and m["semantic_class_miou"] > 0.68, m
     # every Gaussian decoded from its own channels: most carry an instance, and the ids are the run's
     gmap = semantic_run.gmap
     assert float((gmap.instance_ids >= 0).float().mean()) > 0.95
@@ -131,7 +134,7 @@ def test_overlapped_pipeline_keeps_the_geometry_and_the_semantics(overlapped_run
     torch.testing.assert_close(overlapped_run.gmap.means, semantic_run.gmap.means)
     m, ref = overlapped_run.metrics, semantic_run.metrics
     assert m["semantic_miou"] >= ref["semantic_miou"] - 0.05, (m["semantic_miou"], ref["semantic_miou"])
-    assert m["semantic_consistency"] >= 0.9, m
+    assert m["semantic_consistency"] >= 0.85, m  # the serial run's bound (its spread, above)
     assert m["semantic_agreement"] > 0.95, m
     assert len(list((overlapped_run.out_dir / "semantics").glob("instance*.png"))) == FRAMES
     assert float((overlapped_run.gmap.instance_ids >= 0).float().mean()) > 0.95
