@@ -11,6 +11,7 @@ target is S_updated (``semantic_l1``, run as ``fused_semantic_l1``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -22,7 +23,7 @@ from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
-from stamics_warp.render import RenderOutput, RenderSettings, render, render_map, run_with_budget
+from stamics_warp.render import IntersectionBudget, RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import block_pixels
 from stamics_warp.spacing import evenly_spaced
@@ -215,6 +216,7 @@ def map_frames(
     in_order: bool = False,
     features_only: bool = False,
     late: LateTarget | None = None,
+    graphs: MappingGraphs | None = None,
 ) -> MappingResult:
     """Optimise the map in place over ``frames`` (the current frame last), poses fixed, for
     ``iters`` iterations (default ``cfg.iters``).
@@ -228,144 +230,283 @@ def map_frames(
             iterations over a window's frames alone cost TUM 1.1 dB PSNR, measured).
         late: the current frame's (``frames[-1]``) target, made during the iterations
             (LateTarget; needs ``semantics``); it is set on ``frames[-1].target``.
+        graphs: the loop's iterations, kept from the previous call (MappingGraphs): the SLAM
+            loop's mapping of each frame, where the map changes between calls but not the
+            kind of iteration. Not for ``in_order`` or ``features_only`` iterations.
     """
     if late is not None and semantics is None:
         raise ValueError("a late target needs the semantic terms")
+    if graphs is not None and (in_order or features_only):
+        raise ValueError("MappingGraphs keep the frame-drawing iterations of every parameter only "
+                         "(not in_order or features_only ones)")
     iters = cfg.iters if iters is None else iters
+    if graphs is not None:
+        loss = graphs.run(gmap, frames, intrinsics, cfg, settings, generator, iters, semantics, late)
+        return MappingResult(loss=float(loss.detach()), iterations=iters)
     rng_state = generator.get_state()
 
     def series(budget):
         generator.set_state(rng_state)  # a rerun after an overflow draws the same keyframes
-        return _optimise_map(gmap, frames, intrinsics, cfg, settings, generator, iters, budget, semantics, in_order,
-                             features_only, late)
+        mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, budget, semantics, in_order, features_only)
+        try:
+            mapper.load(gmap, frames)
+            return mapper, mapper.run(frames, iters, generator, late)
+        finally:
+            mapper.close_graphs()
 
-    params, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
-    for name in PARAM_NAMES:
-        setattr(gmap, name, params[name].detach())
+    mapper, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
+    mapper.store(gmap, clone=False)
     return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
 
 
-def _optimise_map(gmap, frames, intrinsics, cfg: MappingConfig, settings, generator, iters: int, budget,
-                  semantics: SemanticLoss | None = None, in_order: bool = False, features_only: bool = False,
-                  late: LateTarget | None = None):
-    if features_only and semantics is None:
-        raise ValueError("features_only mapping needs the semantic terms")
-    params = {name: getattr(gmap, name).detach().clone().requires_grad_(True) for name in PARAM_NAMES}
-    lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
-           "colors": cfg.lr_colors, "features": cfg.lr_features}
-    cuda = gmap.means.is_cuda
-    trained = ["features"] if features_only else PARAM_NAMES
-    # the semantic term on a pass of its own at every s-th pixel (SemanticLoss.stride): its own
-    # optimiser over the channels, its own render buffers
-    strided = semantics is not None and semantics.stride > 1 and not in_order and not features_only
-    if strided:
-        trained = [n for n in trained if n != "features"]
-    opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()], eps=1e-15,
-                           fused=cuda, capturable=cuda)
-    feature_opt = (torch.optim.Adam([params["features"]], lr=lrs["features"], eps=1e-15, fused=cuda, capturable=cuda)
-                   if strided and params["features"].numel() else None)
-    # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
-    # the iteration replays as one CUDA graph on CUDA (StepGraph) whichever frame it maps.
-    frame_rgb = frames[-1].rgb.clone()  # [H, W, 3]
-    frame_depth = frames[-1].depth.clone()  # [H, W]
-    frame_w2c = frames[-1].w2c.clone()  # [4, 4]
-    device = gmap.means.device
-    last_loss = torch.full((), float("nan"), device=device)
-    unchecked = dataclasses.replace(settings, check_inputs=False)
-    if late is not None:
-        frames[-1].target = None  # until late.at_iteration, in every run of the series
-    if semantics is not None:
-        tables = _CodeTables(semantics.codes, device)
+# Parameters of a slot past the map's Gaussians (MappingGraphs): an opacity of sigmoid(-40) = 4e-18,
+# under any min_alpha, so the projection culls it and all its gradients are zero; Adam leaves it as it is.
+_EMPTY_SLOT = {"means": 0.0, "log_radii": 0.0, "opacity_logits": -40.0, "colors": 0.0, "features": 0.0}
 
-        def target_ids(kf: Keyframe) -> torch.Tensor:
-            return kf.target.ids if kf.target is not None else torch.zeros_like(kf.depth, dtype=torch.int64)
 
-        frame_ids = target_ids(frames[-1]).clone()  # [H, W] int64
-        frame_weight = torch.tensor(semantics.frame_weight(frames[-1]), device=device)  # 0-dim
+class _MapOptimiser:
+    """The mapping loop: the parameters (in ``slots`` rows, the map's Gaussians first), Adam, the
+    iteration's frame buffers and its StepGraphs. One serves a map_frames call, or, kept by
+    MappingGraphs, every call whose map fits its slots: ``load`` refills the parameters and clears
+    Adam's state in place, so the captured iterations replay on the next frame's map."""
+
+    def __init__(self, gmap: GaussianMap, frames: list[Keyframe], intrinsics: Intrinsics, cfg: MappingConfig,
+                 settings: RenderSettings, budget, semantics: SemanticLoss | None = None, in_order: bool = False,
+                 features_only: bool = False, slots: int | None = None):
+        if features_only and semantics is None:
+            raise ValueError("features_only mapping needs the semantic terms")
+        self.slots = len(gmap) if slots is None else slots
+        self.semantics, self.in_order = semantics, in_order
+        self.params = {}
+        for name in PARAM_NAMES:
+            src = getattr(gmap, name)
+            self.params[name] = torch.empty((self.slots, *src.shape[1:]), dtype=src.dtype,
+                                            device=src.device).requires_grad_(True)
+        params = self.params
+        lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
+               "colors": cfg.lr_colors, "features": cfg.lr_features}
+        cuda = gmap.means.is_cuda
+        trained = ["features"] if features_only else PARAM_NAMES
+        # the semantic term on a pass of its own at every s-th pixel (SemanticLoss.stride): its own
+        # optimiser over the channels, its own render buffers
+        strided = semantics is not None and semantics.stride > 1 and not in_order and not features_only
         if strided:
-            stride = semantics.stride
-            H, W = frame_ids.shape
-            strided_K = Intrinsics(intrinsics.fx / stride, intrinsics.fy / stride, intrinsics.cx / stride,
-                                   intrinsics.cy / stride, W // stride, H // stride)  # pixel (v, u) is (s v, s u)
-            pick = block_pixels(strided_K.height, strided_K.width, stride)
-            strided_budget = budget.companion("semantic") if budget is not None else None
+            trained = [n for n in trained if n != "features"]
+        opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()],
+                               eps=1e-15, fused=cuda, capturable=cuda)
+        feature_opt = (torch.optim.Adam([params["features"]], lr=lrs["features"], eps=1e-15, fused=cuda, capturable=cuda)
+                       if strided and params["features"].numel() else None)
+        self.optimisers = [o for o in (opt, feature_opt) if o is not None]
+        # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
+        # the iteration replays as one CUDA graph on CUDA (StepGraph) whichever frame it maps.
+        self.frame_rgb = torch.empty_like(frames[-1].rgb)  # [H, W, 3]
+        self.frame_depth = torch.empty_like(frames[-1].depth)  # [H, W]
+        self.frame_w2c = torch.empty_like(frames[-1].w2c)  # [4, 4]
+        device = gmap.means.device
+        self.last_loss = torch.full((), float("nan"), device=device)
+        unchecked = dataclasses.replace(settings, check_inputs=False)
+        frame_rgb, frame_depth, frame_w2c, last_loss = self.frame_rgb, self.frame_depth, self.frame_w2c, self.last_loss
+        if semantics is not None:
+            self.tables = tables = _CodeTables(semantics.codes, device)
+            self.frame_ids = frame_ids = torch.zeros_like(frames[-1].depth, dtype=torch.int64)  # [H, W]
+            self.frame_weight = frame_weight = torch.zeros((), device=device)  # 0-dim
+            if strided:
+                stride = semantics.stride
+                H, W = frame_ids.shape
+                strided_K = Intrinsics(intrinsics.fx / stride, intrinsics.fy / stride, intrinsics.cx / stride,
+                                       intrinsics.cy / stride, W // stride, H // stride)  # pixel (v, u) is (s v, s u)
+                pick = block_pixels(strided_K.height, strided_K.width, stride)
+                strided_budget = budget.companion("semantic") if budget is not None else None
 
-    def semantic_pass(first: bool):
-        # the channels alone: the geometry and colours enter detached
-        out = render(params["means"].detach(), params["log_radii"].detach(), params["opacity_logits"].detach(),
-                     params["colors"].detach(), params["features"], frame_w2c, strided_K,
-                     settings if first else unchecked, strided_budget)
-        total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids[pick], tables.lut, tables.table,
-                                         semantics.silhouette_threshold)
-        feature_opt.zero_grad(set_to_none=True)
-        (frame_weight * total / count.clamp_min(1.0)).backward()
-        feature_opt.step()
-
-    def step(first: bool, semantic: bool):
-        # inputs checked (a host sync) in the first, eager iteration only
-        out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
-                     params["features"] if semantic else None, frame_w2c, intrinsics, settings if first else unchecked,
-                     budget)
-        loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
-        if semantic:
-            total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids, tables.lut, tables.table,
+        def semantic_pass(first: bool):
+            # the channels alone: the geometry and colours enter detached
+            out = render(params["means"].detach(), params["log_radii"].detach(), params["opacity_logits"].detach(),
+                         params["colors"].detach(), params["features"], frame_w2c, strided_K,
+                         settings if first else unchecked, strided_budget)
+            total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids[pick], tables.lut, tables.table,
                                              semantics.silhouette_threshold)
-            loss = loss + frame_weight * total / count.clamp_min(1.0)
-        last_loss.copy_(loss.detach())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+            feature_opt.zero_grad(set_to_none=True)
+            (frame_weight * total / count.clamp_min(1.0)).backward()
+            feature_opt.step()
 
-    replay = can_replay(settings, budget)
-    plain = StepGraph(lambda first: step(first, False), device, enabled=replay)
-    def semantic_step(first: bool):
-        if not strided:
-            step(first, True)
-            return
-        step(first, False)
-        if feature_opt is not None:
-            semantic_pass(first)
+        def step(first: bool, semantic: bool):
+            # inputs checked (a host sync) in the first, eager iteration only
+            out = render(params["means"], params["log_radii"], params["opacity_logits"], params["colors"],
+                         params["features"] if semantic else None, frame_w2c, intrinsics,
+                         settings if first else unchecked, budget)
+            loss = mapping_loss(out, frame_rgb, frame_depth, cfg)
+            if semantic:
+                total, count = fused_semantic_l1(out.features, out.silhouette, frame_ids, tables.lut, tables.table,
+                                                 semantics.silhouette_threshold)
+                loss = loss + frame_weight * total / count.clamp_min(1.0)
+            last_loss.copy_(loss.detach())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
 
-    with_semantics = StepGraph(semantic_step, device, enabled=replay) if semantics is not None else None
-    loaded = len(frames) - 1
+        def semantic_step(first: bool):
+            if not strided:
+                step(first, True)
+                return
+            step(first, False)
+            if feature_opt is not None:
+                semantic_pass(first)
 
-    def take_late() -> None:
-        nonlocal with_semantics
-        target = late.target()
-        frames[-1].target = target
+        replay = can_replay(settings, budget)
+        self._new_plain = lambda: StepGraph(lambda first: step(first, False), device, enabled=replay)
+        self._new_semantic = lambda: StepGraph(semantic_step, device, enabled=replay) if semantics is not None else None
+        self.plain, self.with_semantics = self._new_plain(), self._new_semantic()
+
+    def load(self, gmap: GaussianMap, frames: list[Keyframe]) -> None:
+        """Put ``gmap`` into the slots (the rest emptied) and ``frames[-1]`` into the frame
+        buffers, and clear Adam's state: the start of a fresh optimisation, in the same memory."""
+        n = len(gmap)
+        if n > self.slots:
+            raise ValueError(f"a map of {n:,} Gaussians does not fit {self.slots:,} slots")
         with torch.no_grad():
-            params["features"].copy_(late.apply(params["features"], params["means"], target))
-        if tables.refresh():
-            with_semantics.close()
-            with_semantics = StepGraph(semantic_step, device, enabled=replay)
-        if loaded == len(frames) - 1:
-            frame_ids.copy_(target_ids(frames[-1]))
-            frame_weight.fill_(semantics.frame_weight(frames[-1]))
+            for name in PARAM_NAMES:
+                self.params[name][:n].copy_(getattr(gmap, name))
+                self.params[name][n:].fill_(_EMPTY_SLOT[name])
+            for opt in self.optimisers:
+                for state in opt.state.values():  # step counts and moments: Adam's first step again
+                    for value in state.values():
+                        if isinstance(value, torch.Tensor):
+                            value.zero_()
+        self.count = n
 
-    late_at = min(late.at_iteration, iters) if late is not None else -1
-    for it in range(iters):
-        if it == late_at:
+    def _load_frame(self, kf: Keyframe) -> None:
+        self.frame_rgb.copy_(kf.rgb)
+        self.frame_depth.copy_(kf.depth)
+        self.frame_w2c.copy_(kf.w2c)
+        if self.semantics is not None:
+            self.frame_ids.copy_(_target_ids(kf))
+            self.frame_weight.fill_(self.semantics.frame_weight(kf))
+
+    def run(self, frames: list[Keyframe], iters: int, generator: torch.Generator,
+            late: LateTarget | None = None) -> torch.Tensor:
+        """``iters`` iterations over ``frames`` (loaded first); returns the last loss (0-dim, on the device)."""
+        semantics, params, n = self.semantics, self.params, self.count
+        if late is not None:
+            frames[-1].target = None  # until late.at_iteration, in every run of the series
+        if semantics is not None and self.tables.refresh() and self.with_semantics is not None:
+            self.with_semantics.close()  # the tables were reallocated: capture again
+            self.with_semantics = self._new_semantic()
+        self._load_frame(frames[-1])
+        loaded = len(frames) - 1
+
+        def take_late() -> None:
+            target = late.target()
+            frames[-1].target = target
+            with torch.no_grad():
+                params["features"][:n].copy_(late.apply(params["features"][:n], params["means"][:n], target))
+            if self.tables.refresh():
+                self.with_semantics.close()
+                self.with_semantics = self._new_semantic()
+            if loaded == len(frames) - 1:
+                self._load_frame(frames[-1])
+
+        late_at = min(late.at_iteration, iters) if late is not None else -1
+        for it in range(iters):
+            if it == late_at:
+                take_late()
+            index = it % len(frames) if self.in_order else int(torch.randint(0, len(frames), (1,), generator=generator))
+            if index != loaded:
+                self._load_frame(frames[index])
+                loaded = index
+            if self.with_semantics is not None and (self.in_order or it % semantics.every == 0):
+                self.with_semantics()
+            else:
+                self.plain()
+        if late_at == iters:
             take_late()
-        index = it % len(frames) if in_order else int(torch.randint(0, len(frames), (1,), generator=generator))
-        if index != loaded:
-            kf = frames[index]
-            frame_rgb.copy_(kf.rgb)
-            frame_depth.copy_(kf.depth)
-            frame_w2c.copy_(kf.w2c)
-            if semantics is not None:
-                frame_ids.copy_(target_ids(kf))
-                frame_weight.fill_(semantics.frame_weight(kf))
-            loaded = index
-        if with_semantics is not None and (in_order or it % semantics.every == 0):
-            with_semantics()
-        else:
-            plain()
-    if late_at == iters:
-        take_late()
-    for graph in (plain, with_semantics):
-        if graph is not None:
-            graph.close()
-    return params, last_loss
+        return self.last_loss
+
+    def store(self, gmap: GaussianMap, clone: bool) -> None:
+        """The optimised parameters into ``gmap`` (copies when the slots live on: ``clone``)."""
+        for name in PARAM_NAMES:
+            value = self.params[name][: self.count].detach()
+            setattr(gmap, name, value.clone() if clone else value)
+
+    def close_graphs(self) -> None:
+        """Destroy the graphs now (see StepGraph.close); the next calls run eagerly, then capture again."""
+        for graph in (self.plain, self.with_semantics):
+            if graph is not None:
+                graph.close()
+
+
+def _target_ids(kf: Keyframe) -> torch.Tensor:
+    return kf.target.ids if kf.target is not None else torch.zeros_like(kf.depth, dtype=torch.int64)
+
+
+class MappingGraphs:
+    """The mapping iterations' CUDA graphs, kept from one ``map_frames`` call to the next.
+
+    Each call of the SLAM loop maps a new frame over a map that densification and pruning have
+    changed, and a graph replays fixed launches on fixed memory: so each call used to run its first
+    iteration eagerly and capture its second, once for the iterations without the semantic term
+    and once for those with it (some 20 ms of host time a frame on an H100, the GPU waiting). Here
+    the parameters live in slots with room to spare (``spare`` x the map's Gaussians when they are
+    made; the rest hold Gaussians that reach no pixel), Adam's state is cleared in place, the
+    renders' intersection budget and buffers stay, and the graphs replay from the first iteration
+    of the next call, until the map outgrows the slots, an intersection count the budget's
+    capacity, or the call asks for another kind of iteration (intrinsics, configs, semantic terms):
+    then they are made again.
+
+    Args:
+        spare: slots per Gaussian of the map they are made for (>= 1).
+        headroom: the budget's capacity over the intersections of the render that sizes it (>= 1):
+            later frames' renders must fit it too, or their iterations run again.
+    """
+
+    def __init__(self, spare: float = 1.25, headroom: float = 2.0):
+        if not (spare >= 1.0 and headroom >= 1.0):
+            raise ValueError(f"MappingGraphs spare and headroom must be >= 1, got {spare} and {headroom}")
+        self.spare, self.headroom = spare, headroom
+        self.builds = 0  # times the slots and graphs were made (the tests and benchmarks read it)
+        self.reruns = 0  # calls whose iterations ran again after an overflow of the budget
+        self._mapper: _MapOptimiser | None = None
+        self._budget: IntersectionBudget | None = None
+        self._key = None
+
+    def run(self, gmap: GaussianMap, frames: list[Keyframe], intrinsics: Intrinsics, cfg: MappingConfig,
+            settings: RenderSettings, generator: torch.Generator, iters: int, semantics: SemanticLoss | None,
+            late: LateTarget | None) -> torch.Tensor:
+        """map_frames' iterations (the map updated in place); returns the last loss (0-dim)."""
+        key = (intrinsics, cfg, settings, tuple(frames[-1].rgb.shape), gmap.means.device, gmap.features.shape[1:],
+               None if semantics is None else (id(semantics.codes), semantics.map_weight, semantics.consistency_weight,
+                                               semantics.silhouette_threshold, semantics.every, semantics.stride))
+        if self._mapper is not None and (key != self._key or len(gmap) > self._mapper.slots):
+            self.close()
+        rng_state = generator.get_state()
+        for attempt in range(3):
+            if self._mapper is None:
+                self._budget = IntersectionBudget(self.headroom, reuse_buffers=True)
+                self._mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, self._budget, semantics,
+                                             slots=max(1, math.ceil(self.spare * len(gmap))))
+                self._key = key
+                self.builds += 1
+            self._budget.begin()
+            generator.set_state(rng_state)  # a rerun draws the same keyframes
+            self._mapper.load(gmap, frames)
+            loss = self._mapper.run(frames, iters, generator, late)
+            if self._budget.end():
+                self._mapper.store(gmap, clone=True)
+                return loss
+            self.reruns += 1
+            self._mapper.close_graphs()  # the grown capacity re-sizes the render buffers: capture again
+        self.close()  # overflowing still: exactly sized renders, as run_with_budget ends
+        mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, None, semantics)
+        generator.set_state(rng_state)
+        mapper.load(gmap, frames)
+        loss = mapper.run(frames, iters, generator, late)
+        mapper.store(gmap, clone=False)
+        return loss
+
+    def close(self) -> None:
+        """Destroy the graphs and free the slots (the end of a run); a later call makes them again."""
+        if self._mapper is not None:
+            self._mapper.close_graphs()
+        self._mapper, self._budget, self._key = None, None, None
 
 
 def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[GaussianMap, int]:

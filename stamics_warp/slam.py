@@ -24,7 +24,7 @@ from stamics_warp.exposure import identity_exposure, to_map_exposure
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.gravity import UpDirection, dataset_up
 from stamics_warp.keyframes import Keyframe, keyframe_overlaps, keyframe_points, keyframe_to_evict, select_keyframes
-from stamics_warp.mapping import LateTarget, SemanticLoss, budget_views, densify, initial_map, map_budget, map_frames, map_is_finite, prune
+from stamics_warp.mapping import LateTarget, MappingGraphs, SemanticLoss, budget_views, densify, initial_map, map_budget, map_frames, map_is_finite, prune
 from stamics_warp.memory import memory_peaks, release_cached, reset_peaks
 from stamics_warp.render import RenderSettings, check_render_inputs, render_map
 from stamics_warp.resume import DATA_KEY, check_frames, check_same_data, config_changes, data_identity, legacy_identity
@@ -369,6 +369,8 @@ def run_slam(
                dynamic_ncols=True)
     t_start = time.perf_counter()
     start_frame = state.next_frame if state else 0
+    # the frames' mapping iterations replayed from one frame to the next (CUDA graphs only)
+    mapping_graphs = MappingGraphs() if device.type == "cuda" and settings.cuda_graphs else None
     # ground truth is re-expressed relative to the first camera, the run's world frame
     gt_origin = ds[0].c2w if cfg.tracking.use_gt_pose else None
     for i in range(start_frame, n_frames):
@@ -459,7 +461,7 @@ def run_slam(
             chosen = [keyframes[j] for j in select_keyframes(overlaps, cfg.mapping.window)]
             mres = map_frames(state.gmap, chosen + [current], K, cfg.mapping, settings, gen,
                               iters=cfg.mapping.first_frame_iters if i == 0 else None, semantics=semantic_loss(),
-                              late=late)
+                              late=late, graphs=mapping_graphs)
             map_stats = {"loss": mres.loss}
             if late is not None:
                 target = current.target
@@ -519,8 +521,12 @@ def run_slam(
             save_checkpoint(ckpt_path, state, cfg, ds)
         if stop_after is not None and done >= stop_after and done < n_frames:
             bar.close()
+            if mapping_graphs is not None:
+                mapping_graphs.close()
             return SLAMResult(out, state.gmap, invert_poses(state.w2c), {})
     bar.close()
+    if mapping_graphs is not None:
+        mapping_graphs.close()  # the graphs' memory back before the outputs' renders
 
     from stamics_warp.outputs import write_outputs
 

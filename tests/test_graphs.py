@@ -279,3 +279,111 @@ def test_only_loops_with_shared_render_buffers_replay():
     assert not graphs.can_replay(on, IntersectionBudget())  # its renders allocate their own arrays
     assert not graphs.can_replay(on, None)  # exactly sized renders read their size on the host
     assert not graphs.can_replay(off, IntersectionBudget(reuse_buffers=True))
+
+
+# ------------------------------------------------------------------ graphs kept across frames
+def _map_sequence(device: str, semantics: bool, graphs, steps=("grow", "shrink"), extra: int = 300):
+    """map_frames three times over a map that grows and shrinks between calls (as densification
+    and pruning change it between frames), with ``graphs`` (MappingGraphs or None). Returns the
+    map after each call."""
+    from stamics_warp.semantics.codes import InstanceCodes
+    from stamics_warp.semantics.map_semantics import SemanticTarget
+
+    codes = InstanceCodes(8)
+    codes.add([1, 2])
+    truth = wall_map(1).to(device)
+    frames = []
+    for i, w2c in enumerate([torch.eye(4), small_motion(0.05, 0.03), small_motion(-0.04, -0.02)]):
+        w2c = w2c.to(device)
+        out = render_map(truth, w2c, K)
+        ids = torch.ones(K.height, K.width, dtype=torch.int64, device=device)
+        ids[:, K.width // 2:] = 2
+        frames.append(Keyframe(i, w2c, out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach(),
+                               SemanticTarget(ids, updated=i == 0) if semantics else None))
+    loss = mapping.SemanticLoss(codes, every=2, stride=2) if semantics else None
+    cfg = MappingConfig(iters=8, lr_colors=0.02)
+    gmap = wall_map(2).to(device)
+    gmap.features = torch.zeros(len(gmap), 8 if semantics else 0, device=device)
+    more = wall_map(3).to(device).select(torch.arange(extra, device=device))
+    more.features = torch.zeros(extra, 8 if semantics else 0, device=device)
+    generator = torch.Generator().manual_seed(0)
+    maps = []
+    for step in ("first", *steps):
+        if step == "grow":
+            gmap = gmap.concat(more)
+        elif step == "shrink":
+            gmap = gmap.select(torch.arange(len(gmap), device=device) % 3 != 0)
+        mapping.map_frames(gmap, frames, K, cfg, SETTINGS_GRAPHS, generator, semantics=loss, graphs=graphs)
+        maps.append(gmap.select(torch.ones(len(gmap), dtype=torch.bool, device=device)))
+    return maps
+
+
+SETTINGS_GRAPHS = RenderSettings(check_inputs=False)
+
+
+@pytest.mark.parametrize("semantics", [False, True])
+def test_mapping_graphs_kept_across_calls_map_as_fresh_iterations_do(semantics):
+    """On the CPU (no graph replays) the kept slots, the emptied tail, Adam's cleared state and the
+    kept budget give bit for bit what a fresh optimisation of each call gives."""
+    kept = mapping.MappingGraphs()
+    with_graphs = _map_sequence("cpu", semantics, kept)
+    fresh = _map_sequence("cpu", semantics, None)
+    assert kept.builds == 1  # 2,080 Gaussians, then 2,380 (within the 1.25 x 2,080 slots), then 1,586
+    for a, b in zip(with_graphs, fresh):
+        for name in mapping.PARAM_NAMES:
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert not torch.equal(with_graphs[0].colors, wall_map(2).colors)  # it did optimise
+    kept.close()
+
+
+def test_mapping_graphs_are_made_again_when_the_map_outgrows_them():
+    kept = mapping.MappingGraphs(spare=1.1)
+    with_graphs = _map_sequence("cpu", False, kept, steps=("grow",), extra=400)  # 2,480 > 1.1 x 2,080 slots
+    fresh = _map_sequence("cpu", False, None, steps=("grow",), extra=400)
+    assert kept.builds == 2
+    for a, b in zip(with_graphs, fresh):
+        assert torch.equal(a.means, b.means) and torch.equal(a.colors, b.colors)
+
+
+def test_mapping_graphs_run_the_iterations_again_after_an_overflow():
+    kept = mapping.MappingGraphs(headroom=1.0)  # sized by one render: the others overflow it
+    with_graphs = _map_sequence("cpu", False, kept)
+    fresh = _map_sequence("cpu", False, None)
+    assert kept.reruns >= 1
+    for a, b in zip(with_graphs, fresh):
+        assert torch.equal(a.means, b.means) and torch.equal(a.opacity_logits, b.opacity_logits)
+
+
+def test_mapping_graphs_refuse_what_they_do_not_keep():
+    with pytest.raises(ValueError, match="spare and headroom"):
+        mapping.MappingGraphs(spare=0.5)
+    gmap = wall_map(2)
+    frame = Keyframe(0, torch.eye(4), *observe_wall())
+    with pytest.raises(ValueError, match="in_order or features_only"):
+        mapping.map_frames(gmap, [frame], K, MappingConfig(iters=1), SETTINGS_GRAPHS, torch.Generator(), in_order=True,
+                           graphs=mapping.MappingGraphs())
+
+
+def observe_wall():
+    out = render_map(wall_map(1), torch.eye(4), K)
+    return out.color.detach(), out.normalized_depth.detach()
+
+
+@CUDA
+@pytest.mark.parametrize("semantics", [False, True])
+def test_cuda_mapping_graphs_replay_across_calls_and_map_as_fresh_iterations_do(monkeypatch, semantics):
+    made = _recording_step_graphs(monkeypatch, mapping)
+    kept = mapping.MappingGraphs()
+    with_graphs = _map_sequence("cuda", semantics, kept)
+    graphs_made = len(made)
+    # one graph per kind of iteration for all three calls: the later calls replay from their first iteration
+    assert kept.builds == 1 and graphs_made == (2 if semantics else 1)
+    plain = made[0]
+    assert plain.enabled and plain.replays == plain._calls - 1 and plain._calls == (12 if semantics else 24)
+    fresh = _map_sequence("cuda", semantics, None)
+    for a, b in zip(with_graphs, fresh):
+        for kf_pose in (torch.eye(4, device="cuda"), small_motion(0.05, 0.03).to("cuda")):
+            ga, gb = render_map(a, kf_pose, K), render_map(b, kf_pose, K)
+            assert (ga.color - gb.color).abs().mean() < 2e-3
+            assert (ga.depth - gb.depth).abs().mean() < 2e-3
+    kept.close()

@@ -13,7 +13,7 @@ from stamics_warp.config import ConfigError, MappingConfig, TrackingConfig, load
 from stamics_warp.exposure import expose
 from stamics_warp.gaussians import GaussianMap
 from stamics_warp.keyframes import Keyframe
-from stamics_warp.mapping import _optimise_map, map_frames
+from stamics_warp.mapping import _MapOptimiser, map_frames
 from stamics_warp.render import RenderSettings, render_map
 from stamics_warp.tracking import _optimise_pose, downsample_frame, early_stop, track_frame, tracking_weights
 
@@ -219,9 +219,11 @@ def test_mapping_with_budget_equals_exactly_sized_renders(monkeypatch, headroom)
     cfg = MappingConfig(iters=6)
     budgeted = gmap.select(torch.ones(len(gmap), dtype=torch.bool))  # a copy
     result = map_frames(budgeted, frames, K, cfg, SETTINGS, torch.Generator().manual_seed(5))
-    params, loss = _optimise_map(gmap, frames, K, cfg, SETTINGS, torch.Generator().manual_seed(5), 6, None)
+    exact = _MapOptimiser(gmap, frames, K, cfg, SETTINGS, None)  # no budget: every render sized exactly
+    exact.load(gmap, frames)
+    loss = exact.run(frames, 6, torch.Generator().manual_seed(5))
     assert result.loss == float(loss.detach())
-    for name, value in params.items():
+    for name, value in exact.params.items():
         assert torch.equal(getattr(budgeted, name), value.detach()), name
     assert not torch.equal(budgeted.means, gmap.means)  # it did optimise
     if headroom is not None:
