@@ -21,8 +21,10 @@ and is told so (``step(first=True)``: the place for host-side work such as input
 second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every
 call runs eagerly: the results are the same either way (tests/test_graphs.py).
 
-A loop ``close()``s its graphs when it ends, because a long run captures a few graphs per frame
-and each holds memory in two places that nothing else gives back:
+A loop ``close()``s its graphs when it ends (the SLAM loop's mapping keeps its graphs from one
+frame to the next instead, ``mapping.MappingGraphs``, and closes them when the map outgrows them),
+because a long run captures a few graphs per frame and each holds memory in two places that
+nothing else gives back:
 - torch's caching allocator keeps a destroyed graph's private pool cached until
   ``torch.cuda.empty_cache()`` (or an out-of-memory in torch itself), out of Warp's reach
   (``stamics_warp.memory.release_cached`` empties it between frames once it holds 2 GiB unused or the

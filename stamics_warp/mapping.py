@@ -19,7 +19,7 @@ import torch
 
 from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
-from stamics_warp.gaussians import PARAM_NAMES, GaussianMap
+from stamics_warp.gaussians import EMPTY_SLOT, PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
@@ -259,11 +259,6 @@ def map_frames(
     return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
 
 
-# Parameters of a slot past the map's Gaussians (MappingGraphs): an opacity of sigmoid(-40) = 4e-18,
-# under any min_alpha, so the projection culls it and all its gradients are zero; Adam leaves it as it is.
-_EMPTY_SLOT = {"means": 0.0, "log_radii": 0.0, "opacity_logits": -40.0, "colors": 0.0, "features": 0.0}
-
-
 class _MapOptimiser:
     """The mapping loop: the parameters (in ``slots`` rows, the map's Gaussians first), Adam, the
     iteration's frame buffers and its StepGraphs. One serves a map_frames call, or, kept by
@@ -366,7 +361,7 @@ class _MapOptimiser:
         with torch.no_grad():
             for name in PARAM_NAMES:
                 self.params[name][:n].copy_(getattr(gmap, name))
-                self.params[name][n:].fill_(_EMPTY_SLOT[name])
+                self.params[name][n:].fill_(EMPTY_SLOT[name])  # Adam leaves them as they are: zero gradients
             for opt in self.optimisers:
                 for state in opt.state.values():  # step counts and moments: Adam's first step again
                     for value in state.values():
@@ -467,6 +462,7 @@ class MappingGraphs:
         self._mapper: _MapOptimiser | None = None
         self._budget: IntersectionBudget | None = None
         self._key = None
+        self._fresh = True  # no graph of the mapper alive: its next series may size the budget
 
     def run(self, gmap: GaussianMap, frames: list[Keyframe], intrinsics: Intrinsics, cfg: MappingConfig,
             settings: RenderSettings, generator: torch.Generator, iters: int, semantics: SemanticLoss | None,
@@ -484,16 +480,22 @@ class MappingGraphs:
                 self._mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, self._budget, semantics,
                                              slots=max(1, math.ceil(self.spare * len(gmap))))
                 self._key = key
+                self._fresh = True
                 self.builds += 1
-            self._budget.begin()
+            # Only a series with no live graph sizes the budget: one that re-sized the buffers under
+            # a kept graph (a graph made anew mid-call, its first render eager) would leave that
+            # graph reading freed memory. The others keep the capacity, and end() checks it.
+            self._budget.begin(calibrate=self._fresh)
             generator.set_state(rng_state)  # a rerun draws the same keyframes
             self._mapper.load(gmap, frames)
             loss = self._mapper.run(frames, iters, generator, late)
+            self._fresh = False
             if self._budget.end():
                 self._mapper.store(gmap, clone=True)
                 return loss
             self.reruns += 1
             self._mapper.close_graphs()  # the grown capacity re-sizes the render buffers: capture again
+            self._fresh = True
         self.close()  # overflowing still: exactly sized renders, as run_with_budget ends
         mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, None, semantics)
         generator.set_state(rng_state)

@@ -280,12 +280,15 @@ class IntersectionBudget:
             self._companions[name] = IntersectionBudget(self.headroom, reuse_buffers=self.buffers is not None)
         return self._companions[name]
 
-    def begin(self) -> None:
-        self._calibrating = True
+    def begin(self, calibrate: bool = True) -> None:
+        """Start a series; with ``calibrate=False`` its first render keeps the capacity as it is
+        (no host count: the series' captured graphs read the buffers it sized), ``end()`` still
+        checks."""
+        self._calibrating = calibrate or self._peak is None
         if self._peak is not None:
             self._peak.zero_()
         for c in self._companions.values():
-            c.begin()
+            c.begin(calibrate)
 
     def end(self) -> bool:
         """True when every render since ``begin()`` fitted; else grow ``capacity`` (one sync)."""
@@ -394,6 +397,9 @@ def raster_forward(
                                  "diverged (huge radii) or the camera sits inside it")
             if budget is not None:
                 budget._calibrate(capacity, device)
+                # sized by the budget, not the count: a graph captured over the series' buffers
+                # keeps reading them (re-sized here, they were freed under it: an illegal address)
+                capacity = budget.capacity
         else:
             capacity = budget.capacity
     st.capacity = capacity

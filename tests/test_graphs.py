@@ -282,10 +282,12 @@ def test_only_loops_with_shared_render_buffers_replay():
 
 
 # ------------------------------------------------------------------ graphs kept across frames
-def _map_sequence(device: str, semantics: bool, graphs, steps=("grow", "shrink"), extra: int = 300):
+def _map_sequence(device: str, semantics: bool, graphs, steps=("grow", "shrink"), extra: int = 300,
+                  new_instance: bool = False, on_call=None):
     """map_frames three times over a map that grows and shrinks between calls (as densification
-    and pruning change it between frames), with ``graphs`` (MappingGraphs or None). Returns the
-    map after each call."""
+    and pruning change it between frames), with ``graphs`` (MappingGraphs or None); with
+    ``new_instance`` an instance id past the codes' tables joins before the second call. Returns
+    the map after each call; ``on_call()`` runs after each."""
     from stamics_warp.semantics.codes import InstanceCodes
     from stamics_warp.semantics.map_semantics import SemanticTarget
 
@@ -311,10 +313,14 @@ def _map_sequence(device: str, semantics: bool, graphs, steps=("grow", "shrink")
     for step in ("first", *steps):
         if step == "grow":
             gmap = gmap.concat(more)
+            if new_instance:
+                codes.add([1000])  # the lookup table grows past its room: the semantic graph is made anew
         elif step == "shrink":
             gmap = gmap.select(torch.arange(len(gmap), device=device) % 3 != 0)
         mapping.map_frames(gmap, frames, K, cfg, SETTINGS_GRAPHS, generator, semantics=loss, graphs=graphs)
         maps.append(gmap.select(torch.ones(len(gmap), dtype=torch.bool, device=device)))
+        if on_call is not None:
+            on_call()
     return maps
 
 
@@ -334,6 +340,22 @@ def test_mapping_graphs_kept_across_calls_map_as_fresh_iterations_do(semantics):
             assert torch.equal(getattr(a, name), getattr(b, name)), name
     assert not torch.equal(with_graphs[0].colors, wall_map(2).colors)  # it did optimise
     kept.close()
+
+
+def test_mapping_graphs_keep_their_render_buffers_while_a_graph_is_made_anew():
+    """A graph made anew in a later call (the codes' tables grew) runs its first iteration eagerly;
+    that render must not re-size the budget's buffers, which the other kept graph replays over
+    (it did: an illegal address on an H200 400 frames into office0)."""
+    kept = mapping.MappingGraphs()
+    seen = []
+    with_graphs = _map_sequence("cpu", True, kept, new_instance=True,
+                                on_call=lambda: seen.append({k: id(v) for k, v in kept._budget.buffers.items()}))
+    fresh = _map_sequence("cpu", True, None, new_instance=True)
+    assert kept.builds == 1 and kept.reruns == 0
+    for before, after in zip(seen, seen[1:]):
+        assert all(after[name] == ident for name, ident in before.items()), "a kept graph's buffer was replaced"
+    for a, b in zip(with_graphs, fresh):
+        assert torch.equal(a.features, b.features) and torch.equal(a.means, b.means)
 
 
 def test_mapping_graphs_are_made_again_when_the_map_outgrows_them():
