@@ -242,7 +242,15 @@ def map_frames(
     iters = cfg.iters if iters is None else iters
     if graphs is not None:
         loss = graphs.run(gmap, frames, intrinsics, cfg, settings, generator, iters, semantics, late)
-        return MappingResult(loss=float(loss.detach()), iterations=iters)
+    else:
+        loss = _map_afresh(gmap, frames, intrinsics, cfg, settings, generator, iters, semantics, in_order, features_only,
+                           late)
+    return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
+
+
+def _map_afresh(gmap, frames, intrinsics, cfg, settings, generator, iters, semantics, in_order, features_only,
+                late) -> torch.Tensor:
+    """map_frames' iterations in a loop made for this call; returns the last loss (0-dim)."""
     rng_state = generator.get_state()
 
     def series(budget):
@@ -256,7 +264,7 @@ def map_frames(
 
     mapper, loss = run_with_budget(series, headroom=1.5)  # keyframes seen from elsewhere meet more tiles
     mapper.store(gmap, clone=False)
-    return MappingResult(loss=float(loss.detach()), iterations=iters)  # read once: a read per iteration syncs
+    return loss
 
 
 class _MapOptimiser:
@@ -496,13 +504,9 @@ class MappingGraphs:
             self.reruns += 1
             self._mapper.close_graphs()  # the grown capacity re-sizes the render buffers: capture again
             self._fresh = True
-        self.close()  # overflowing still: exactly sized renders, as run_with_budget ends
-        mapper = _MapOptimiser(gmap, frames, intrinsics, cfg, settings, None, semantics)
+        self.close()  # overflowing still: the iterations of a call without kept graphs
         generator.set_state(rng_state)
-        mapper.load(gmap, frames)
-        loss = mapper.run(frames, iters, generator, late)
-        mapper.store(gmap, clone=False)
-        return loss
+        return _map_afresh(gmap, frames, intrinsics, cfg, settings, generator, iters, semantics, False, False, late)
 
     def close(self) -> None:
         """Destroy the graphs and free the slots (the end of a run); a later call makes them again."""

@@ -13,7 +13,7 @@ from stamics_warp import graphs, mapping, tracking
 from stamics_warp.config import MappingConfig, TrackingConfig, load_config
 from stamics_warp.keyframes import Keyframe
 from stamics_warp.render import RenderSettings, render_map
-from test_tracking import K, small_motion, wall_map  # the tracking tests' scene, on CUDA here
+from test_tracking import K, observe, small_motion, wall_map  # the tracking tests' scene, on CUDA here
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
 
@@ -297,11 +297,9 @@ def _map_sequence(device: str, semantics: bool, graphs, steps=("grow", "shrink")
     frames = []
     for i, w2c in enumerate([torch.eye(4), small_motion(0.05, 0.03), small_motion(-0.04, -0.02)]):
         w2c = w2c.to(device)
-        out = render_map(truth, w2c, K)
         ids = torch.ones(K.height, K.width, dtype=torch.int64, device=device)
         ids[:, K.width // 2:] = 2
-        frames.append(Keyframe(i, w2c, out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach(),
-                               SemanticTarget(ids, updated=i == 0) if semantics else None))
+        frames.append(Keyframe(i, w2c, *observe(truth, w2c), SemanticTarget(ids, updated=i == 0) if semantics else None))
     loss = mapping.SemanticLoss(codes, every=2, stride=2) if semantics else None
     cfg = MappingConfig(iters=8, lr_colors=0.02)
     gmap = wall_map(2).to(device)
@@ -380,15 +378,11 @@ def test_mapping_graphs_refuse_what_they_do_not_keep():
     with pytest.raises(ValueError, match="spare and headroom"):
         mapping.MappingGraphs(spare=0.5)
     gmap = wall_map(2)
-    frame = Keyframe(0, torch.eye(4), *observe_wall())
+    frame = Keyframe(0, torch.eye(4), *observe(wall_map(1), torch.eye(4)))
     with pytest.raises(ValueError, match="in_order or features_only"):
         mapping.map_frames(gmap, [frame], K, MappingConfig(iters=1), SETTINGS_GRAPHS, torch.Generator(), in_order=True,
                            graphs=mapping.MappingGraphs())
 
-
-def observe_wall():
-    out = render_map(wall_map(1), torch.eye(4), K)
-    return out.color.detach(), out.normalized_depth.detach()
 
 
 @CUDA
