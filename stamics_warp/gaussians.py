@@ -17,9 +17,9 @@ from stamics_warp.atomic import atomic_path
 CHECKPOINT_VERSION = 1
 
 PARAM_NAMES = ("means", "log_radii", "opacity_logits", "colors", "features")
-# The parameters of an empty slot, a row past a map's Gaussians in mapping.MappingGraphs' kept
-# parameters: an opacity of sigmoid(-40) = 4e-18, under any min_alpha, so the projection culls it,
-# no pixel sees it and all its gradients are zero.
+# The parameters of an empty slot, a row past a map's Gaussians in the loops' kept buffers
+# (mapping.MappingGraphs, tracking.TrackingGraphs): an opacity of sigmoid(-40) = 4e-18, under any
+# min_alpha, so the projection culls it, no pixel sees it and all its gradients are zero.
 EMPTY_SLOT = {"means": 0.0, "log_radii": 0.0, "opacity_logits": -40.0, "colors": 0.0, "features": 0.0}
 
 

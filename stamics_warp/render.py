@@ -260,12 +260,19 @@ class IntersectionBudget:
     Args:
         headroom: capacity over the calibrating render's count (>= 1).
         reuse_buffers: let the renders of the series share their arrays (see above).
+        refit: a calibrating render leaves a capacity that holds ``refit`` times its count (1 <=
+            refit <= headroom; default headroom): a budget kept over many series (the loops' kept
+            graphs, whose captured renders read its buffers) then re-sizes them only when the
+            counts have grown past its margin, not whenever they grow.
     """
 
-    def __init__(self, headroom: float = 1.25, reuse_buffers: bool = False):
+    def __init__(self, headroom: float = 1.25, reuse_buffers: bool = False, refit: float | None = None):
         if not headroom >= 1.0:
             raise ValueError(f"IntersectionBudget headroom must be >= 1, got {headroom}")
-        self.headroom = headroom
+        refit = headroom if refit is None else refit
+        if not 1.0 <= refit <= headroom:
+            raise ValueError(f"IntersectionBudget refit must be in [1, headroom], got {refit}")
+        self.headroom, self.refit = headroom, refit
         self.capacity = 0
         self.buffers: dict[str, wp.array] | None = {} if reuse_buffers else None
         self._peak: wp.array | None = None  # [1] int32, largest count since begin()
@@ -277,7 +284,8 @@ class IntersectionBudget:
         (another resolution), begun and checked with this one: ``end()`` fails when either
         overflowed, so the series reruns with both grown."""
         if name not in self._companions:
-            self._companions[name] = IntersectionBudget(self.headroom, reuse_buffers=self.buffers is not None)
+            self._companions[name] = IntersectionBudget(self.headroom, reuse_buffers=self.buffers is not None,
+                                                        refit=self.refit)
         return self._companions[name]
 
     def begin(self, calibrate: bool = True) -> None:
@@ -302,7 +310,8 @@ class IntersectionBudget:
         return False
 
     def _calibrate(self, count: int, device: str) -> None:
-        self.capacity = max(self.capacity, math.ceil(self.headroom * count))
+        if self.capacity < self.refit * count:
+            self.capacity = math.ceil(self.headroom * count)
         if self._peak is None or str(self._peak.device) != device:
             self._peak = wp.zeros(1, dtype=wp.int32, device=device)
         self._calibrating = False

@@ -32,7 +32,7 @@ from stamics_warp.run_folder import CHECKPOINT_NAME, CONFIG_NAME, WRITE_PROBE, c
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.config import SemanticResolution
 from stamics_warp.semantics.map_semantics import MapSemantics, SemanticTarget
-from stamics_warp.tracking import SemanticTrackingTarget, constant_velocity, refine_with_semantics, track_frame
+from stamics_warp.tracking import SemanticTrackingTarget, TrackingGraphs, constant_velocity, refine_with_semantics, track_frame
 
 #: 2: semantics (the front end's state, the frames' targets, the instance codes); loads with
 #: torch.load(weights_only=True): tensors, numbers, strings, lists and dicts only. Optional keys
@@ -369,8 +369,9 @@ def run_slam(
                dynamic_ncols=True)
     t_start = time.perf_counter()
     start_frame = state.next_frame if state else 0
-    # the frames' mapping iterations replayed from one frame to the next (CUDA graphs only)
-    mapping_graphs = MappingGraphs() if device.type == "cuda" and settings.cuda_graphs else None
+    # the frames' tracking and mapping iterations replayed from one frame to the next (CUDA graphs only)
+    kept = device.type == "cuda" and settings.cuda_graphs
+    tracking_graphs, mapping_graphs = (TrackingGraphs(), MappingGraphs()) if kept else (None, None)
     # ground truth is re-expressed relative to the first camera, the run's world frame
     gt_origin = ds[0].c2w if cfg.tracking.use_gt_pose else None
     for i in range(start_frame, n_frames):
@@ -396,7 +397,8 @@ def run_slam(
                 w2c = torch.from_numpy(np.linalg.inv(frame.c2w) @ gt_origin).float().to(device)
                 track_stats = {"iters": 0, "loss": 0.0}
             else:
-                res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings, init_exposure=exposure)
+                res = track_frame(state.gmap, rgb, depth, K, init, cfg.tracking, settings, init_exposure=exposure,
+                                  graphs=tracking_graphs)
                 w2c, exposure = res.w2c, res.exposure
                 track_stats = {"iters": res.iterations, "loss": res.loss}
             check_step(w2c, prev, i, cfg, ckpt_path)
@@ -521,12 +523,14 @@ def run_slam(
             save_checkpoint(ckpt_path, state, cfg, ds)
         if stop_after is not None and done >= stop_after and done < n_frames:
             bar.close()
-            if mapping_graphs is not None:
+            if kept:
+                tracking_graphs.close()
                 mapping_graphs.close()
             return SLAMResult(out, state.gmap, invert_poses(state.w2c), {})
     bar.close()
-    if mapping_graphs is not None:
-        mapping_graphs.close()  # the graphs' memory back before the outputs' renders
+    if kept:  # the graphs' memory back before the outputs' renders
+        tracking_graphs.close()
+        mapping_graphs.close()
 
     from stamics_warp.outputs import write_outputs
 

@@ -23,10 +23,10 @@ import torch
 from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.exposure import expose, identity_exposure
-from stamics_warp.gaussians import GaussianMap
+from stamics_warp.gaussians import EMPTY_SLOT, PARAM_NAMES, GaussianMap
 from stamics_warp.graphs import StepGraph, can_replay
 from stamics_warp.losses import fused_tracking_loss, semantic_l1
-from stamics_warp.render import RenderSettings, render_map, run_with_budget
+from stamics_warp.render import IntersectionBudget, RenderSettings, render_map, run_with_budget
 
 
 @dataclass
@@ -175,6 +175,7 @@ def track_frame(
     cfg: TrackingConfig,
     settings: RenderSettings,
     init_exposure: torch.Tensor | None = None,
+    graphs: TrackingGraphs | None = None,
 ) -> TrackingResult:
     """Optimise the world-to-camera pose of one frame against the fixed map.
 
@@ -184,6 +185,7 @@ def track_frame(
         intrinsics: the camera; init_w2c: [4, 4] initial pose.
         init_exposure: [2] (log_gain, bias) to start from when ``cfg.exposure`` (default: the
             map's own, zeros); ignored otherwise.
+        graphs: the stages' loops, kept from the previous call (TrackingGraphs: the SLAM loop's frames).
     Returns:
         TrackingResult with the best pose (``iterations`` counts both stages; ``initial_loss`` is
         the first stage's).
@@ -195,16 +197,22 @@ def track_frame(
         small_rgb, small_depth, small_K = downsample_frame(rgb, depth, intrinsics, cfg.coarse_factor)
         coarse_cfg = dataclasses.replace(cfg, iters=cfg.coarse_iters)
         coarse_settings = dataclasses.replace(settings, screen_dilation=settings.screen_dilation + cfg.coarse_dilation)
-        coarse = run_with_budget(lambda budget: _optimise_pose(frozen, small_rgb, small_depth, small_K, init_w2c, coarse_cfg,
-                                                               coarse_settings, budget, exposure))
+        coarse = _stage(frozen, small_rgb, small_depth, small_K, init_w2c, coarse_cfg, coarse_settings, exposure, graphs)
         if math.isfinite(coarse.loss):
             init_w2c, exposure = coarse.w2c, coarse.exposure
-    fine = run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget,
-                                                         exposure))
+    fine = _stage(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, exposure, graphs)
     if coarse is None:
         return fine
     return TrackingResult(w2c=fine.w2c, loss=fine.loss, initial_loss=coarse.initial_loss,
                           iterations=coarse.iterations + fine.iterations, exposure=fine.exposure)
+
+
+def _stage(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, exposure, graphs) -> TrackingResult:
+    """One stage of track_frame: through the kept loop of ``graphs`` where given, else a loop of its own."""
+    if graphs is not None:
+        return graphs.run(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, exposure)
+    return run_with_budget(lambda budget: _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, budget,
+                                                         exposure))
 
 
 def frozen_geometry(gmap: GaussianMap, with_features: bool = False) -> GaussianMap:
@@ -243,71 +251,196 @@ def refine_with_semantics(gmap: GaussianMap, rgb, depth, intrinsics: Intrinsics,
 def _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg: TrackingConfig, settings, budget,
                    init_exposure: torch.Tensor | None = None,
                    semantic: SemanticTrackingTarget | None = None) -> TrackingResult:
-    # The losses and poses stay on the device and are read every ``check_every`` iterations:
-    # a read per iteration waited for the GPU each time. Iterations past the stopping point
-    # are discarded, so the result is that of checking every iteration. Each iteration after
-    # the first is the replay of a CUDA graph on CUDA (StepGraph): it records its loss and pose
-    # at the position ``done`` holds on the device.
-    device = depth.device
-    q0, t0 = quat_trans_from_w2c(init_w2c)
-    q = q0.clone().requires_grad_(True)
-    t = t0.clone().requires_grad_(True)
-    groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
-    e0 = identity_exposure(device) if init_exposure is None else init_exposure.detach().to(device)
-    e = e0.clone().requires_grad_(True) if cfg.exposure else e0
-    if cfg.exposure:
-        groups.append({"params": [e], "lr": cfg.lr_exposure})
-    # fused: one launch per step instead of a dozen; capturable: its step count on the device
-    opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda, capturable=q.is_cuda)
-    losses = torch.empty(cfg.iters, device=device)  # [iters]
-    poses = torch.empty(cfg.iters, 4, 4, device=device)  # [iters, 4, 4]
-    exposures = torch.empty(cfg.iters, 2, device=device)  # [iters, 2]
-    done = torch.zeros(1, dtype=torch.long, device=device)  # [1] iterations recorded
-    weights = None
-    unchecked = dataclasses.replace(settings, check_inputs=False)
+    """One tracking stage from ``init_w2c``, its loop made for this call alone (see _PoseOptimiser)."""
+    stage = _PoseOptimiser(frozen, rgb, depth, intrinsics, cfg, settings, budget, semantic is not None)
+    try:
+        stage.load(frozen, rgb, depth, init_w2c, init_exposure, semantic)
+        return stage.run(init_w2c)
+    finally:
+        stage.graph.close()
 
-    def step(first: bool):
-        nonlocal weights
-        w2c = pose_matrix(q, t)  # normalises q itself
-        # inputs checked (a host sync) in the first, eager iteration only
-        out = render_map(frozen, w2c, intrinsics, settings if first else unchecked, budget)
-        if first:
+
+class _PoseOptimiser:
+    """One tracking stage's loop: the map (in ``slots`` rows, the map's Gaussians first, the rest
+    culled), the frame, the pose (and exposure) under Adam, the per-iteration records and the
+    iteration's StepGraph. One serves a call, or, kept by TrackingGraphs, every call whose map fits
+    its slots: ``load`` refills all of it in place, so the captured iteration replays on the next
+    frame."""
+
+    def __init__(self, frozen: GaussianMap, rgb: torch.Tensor, depth: torch.Tensor, intrinsics: Intrinsics,
+                 cfg: TrackingConfig, settings: RenderSettings, budget, semantic: bool = False, slots: int | None = None):
+        device = depth.device
+        self.slots = len(frozen) if slots is None else slots
+        self.intrinsics, self.cfg, self.settings, self.budget = intrinsics, cfg, settings, budget
+
+        def slot(t: torch.Tensor) -> torch.Tensor:
+            return torch.empty((self.slots, *t.shape[1:]), dtype=t.dtype, device=t.device)
+
+        no_ids = torch.full((self.slots,), -1, dtype=torch.int64, device=device)
+        self.map = GaussianMap(means=slot(frozen.means), log_radii=slot(frozen.log_radii),
+                               opacity_logits=slot(frozen.opacity_logits), colors=slot(frozen.colors),
+                               features=slot(frozen.features), instance_ids=no_ids, class_ids=no_ids.clone())
+        self.rgb, self.depth = torch.empty_like(rgb), torch.empty_like(depth)  # [H, W, 3], [H, W]
+        self.q = torch.zeros(4, device=device, requires_grad=True)
+        self.t = torch.zeros(3, device=device, requires_grad=True)
+        self.e = torch.zeros(2, device=device, requires_grad=cfg.exposure)
+        q, t, e = self.q, self.t, self.e
+        groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
+        if cfg.exposure:
+            groups.append({"params": [e], "lr": cfg.lr_exposure})
+        # fused: one launch per step instead of a dozen; capturable: its step count on the device
+        self.opt = opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda, capturable=q.is_cuda)
+        # The losses and poses stay on the device and are read every ``check_every`` iterations:
+        # a read per iteration waited for the GPU each time. Each iteration after the first is the
+        # replay of a CUDA graph on CUDA (StepGraph): it records its loss and pose at the position
+        # ``done`` holds on the device.
+        self.losses = losses = torch.empty(cfg.iters, device=device)  # [iters]
+        self.poses = poses = torch.empty(cfg.iters, 4, 4, device=device)  # [iters, 4, 4]
+        self.exposures = exposures = torch.empty(cfg.iters, 2, device=device)  # [iters, 2]
+        self.done = done = torch.zeros(1, dtype=torch.long, device=device)  # [1] iterations recorded
+        self.weights = weights = torch.zeros(*depth.shape, 2, device=device)  # [H, W, 2] chosen in load
+        self.codes = self.has_target = None
+        if semantic:
+            self.codes = torch.empty(*depth.shape, frozen.features.shape[1], device=device)  # [H, W, C]
+            self.has_target = torch.zeros(depth.shape, dtype=torch.bool, device=device)  # [H, W]
+            self.semantic_weight = torch.zeros((), device=device)
+        unchecked = dataclasses.replace(settings, check_inputs=False)  # load's render checked the inputs
+        gmap, frame_rgb, frame_depth = self.map, self.rgb, self.depth
+
+        def step(first: bool):
+            w2c = pose_matrix(q, t)  # normalises q itself
+            out = render_map(gmap, w2c, intrinsics, unchecked, budget)
+            loss = tracking_loss(out, frame_rgb, frame_depth, cfg, weights, e if cfg.exposure else None)
+            if semantic:
+                # the normalised S against the codes on the pixels tracking weighs (chosen at the
+                # initial pose, so no silhouette threshold of its own: -inf)
+                total, _ = semantic_l1(out.features / out.silhouette.clamp_min(1e-3).unsqueeze(-1), out.silhouette,
+                                       self.codes, self.has_target & (weights.sum(-1) > 0), float("-inf"))
+                loss = loss + self.semantic_weight * total
+            losses.index_copy_(0, done, loss.detach().reshape(1))
+            poses.index_copy_(0, done, w2c.detach().unsqueeze(0))
+            exposures.index_copy_(0, done, e.detach().unsqueeze(0))
+            done.add_(1)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        self.graph = StepGraph(step, device, enabled=can_replay(settings, budget))
+
+    def load(self, frozen: GaussianMap, rgb: torch.Tensor, depth: torch.Tensor, init_w2c: torch.Tensor,
+             init_exposure: torch.Tensor | None, semantic: SemanticTrackingTarget | None = None) -> None:
+        """Refill the map, frame, pose, exposure and records, clear Adam's state, and choose the
+        pixel set at the initial pose (a render; it checks the inputs and sizes a calibrating budget)."""
+        n, cfg = len(frozen), self.cfg
+        if n > self.slots:
+            raise ValueError(f"a map of {n:,} Gaussians does not fit {self.slots:,} slots")
+        device = self.depth.device
+        with torch.no_grad():
+            for name in PARAM_NAMES:
+                getattr(self.map, name)[:n].copy_(getattr(frozen, name))
+                getattr(self.map, name)[n:].fill_(EMPTY_SLOT[name])
+            self.rgb.copy_(rgb)
+            self.depth.copy_(depth)
+            q0, t0 = quat_trans_from_w2c(init_w2c)
+            self.q.copy_(q0)
+            self.t.copy_(t0)
+            self.e0 = identity_exposure(device) if init_exposure is None else init_exposure.detach().to(device)
+            self.e.copy_(self.e0)
+            for state in self.opt.state.values():  # step counts and moments: Adam's first step again
+                for value in state.values():
+                    if isinstance(value, torch.Tensor):
+                        value.zero_()
+            self.done.zero_()
+            if semantic is not None:
+                self.codes.copy_(semantic.codes)
+                self.has_target.copy_(semantic.has_target)
+                self.semantic_weight.fill_(semantic.weight)
             # Chosen once, at the initial pose: a mask re-chosen every iteration lets the
             # optimiser lower the summed loss by sliding pixels out of it (measured: it drifted
             # off a perfect map of the frame itself until no pixel was left).
-            mask = tracking_mask(out, depth, cfg)
-            weights = tracking_weights(mask, depth, cfg)  # once, not by every loss call
+            out = render_map(self.map, pose_matrix(self.q, self.t), self.intrinsics, self.settings, self.budget)
+            mask = tracking_mask(out, self.depth, cfg)
+            self.weights.copy_(tracking_weights(mask, self.depth, cfg))  # once, not by every loss call
             if cfg.exposure:
-                with torch.no_grad():
-                    e[0] = gain_from_ratio(out, rgb, mask.float(), e[1])
-        loss = tracking_loss(out, rgb, depth, cfg, weights, e if cfg.exposure else None)
-        if semantic is not None:
-            # the normalised S against the codes on the pixels tracking weighs (chosen at the
-            # initial pose, so no silhouette threshold of its own: -inf)
-            total, _ = semantic_l1(out.features / out.silhouette.clamp_min(1e-3).unsqueeze(-1), out.silhouette,
-                                   semantic.codes, semantic.has_target & (weights.sum(-1) > 0), float("-inf"))
-            loss = loss + semantic.weight * total
-        losses.index_copy_(0, done, loss.detach().reshape(1))
-        poses.index_copy_(0, done, w2c.detach().unsqueeze(0))
-        exposures.index_copy_(0, done, e.detach().unsqueeze(0))
-        done.add_(1)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+                self.e[0] = gain_from_ratio(out, self.rgb, mask.float(), self.e[1])
 
-    iteration = StepGraph(step, device, enabled=can_replay(settings, budget))
-    stop = None
-    for it in range(1, cfg.iters + 1):
-        iteration()
-        if it % cfg.check_every == 0 or it == cfg.iters:
-            history = losses[:it].tolist()
-            stop = early_stop(history, cfg)
-            if stop is not None:
-                break
-    iteration.close()
-    iterations, best_it = stop
-    if best_it == 0:
-        return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0], iterations=iterations,
-                              exposure=e0)
-    return TrackingResult(w2c=poses[best_it - 1].clone(), loss=history[best_it - 1], initial_loss=history[0],
-                          iterations=iterations, exposure=exposures[best_it - 1].clone() if cfg.exposure else e0)
+    def run(self, init_w2c: torch.Tensor) -> TrackingResult:
+        """The iterations, stopped early (``early_stop``); the best pose found."""
+        cfg = self.cfg
+        stop = None
+        for it in range(1, cfg.iters + 1):
+            self.graph()
+            if it % cfg.check_every == 0 or it == cfg.iters:
+                history = self.losses[:it].tolist()
+                stop = early_stop(history, cfg)
+                if stop is not None:
+                    break
+        iterations, best_it = stop
+        if best_it == 0:
+            return TrackingResult(w2c=init_w2c.detach().clone(), loss=float("inf"), initial_loss=history[0],
+                                  iterations=iterations, exposure=self.e0)
+        return TrackingResult(w2c=self.poses[best_it - 1].clone(), loss=history[best_it - 1], initial_loss=history[0],
+                              iterations=iterations,
+                              exposure=self.exposures[best_it - 1].clone() if cfg.exposure else self.e0)
+
+
+class TrackingGraphs:
+    """The tracking iterations' CUDA graphs, kept from one ``track_frame`` call to the next (one
+    per stage: coarse, fine), as MappingGraphs keeps mapping's: the map in slots with room to
+    spare, the pose, frame and records refilled in place, the intersection budget kept. Each call
+    still renders once at its initial pose (the pixel set), which also counts the intersections:
+    a budget that would not hold ``refit`` times that many grows to ``headroom`` times, and its
+    graph is captured again (growing whenever the count grew re-captured 18 of room0's 20 frames);
+    a render that overflows it all the same runs the stage again.
+
+    Args:
+        spare: slots per Gaussian of the map they are made for (>= 1).
+        headroom: the budget's capacity over the initial render's intersections when it is sized.
+        refit: the margin below which it is sized again (1 <= refit <= headroom).
+    """
+
+    def __init__(self, spare: float = 1.25, headroom: float = 1.5, refit: float = 1.1):
+        if not (spare >= 1.0 and headroom >= refit >= 1.0):
+            raise ValueError(f"TrackingGraphs needs spare >= 1 and headroom >= refit >= 1, got {spare}, {headroom}, {refit}")
+        self.spare, self.headroom, self.refit = spare, headroom, refit
+        self.builds = 0  # stages' slots and graphs made (the tests and benchmarks read it)
+        self.recaptures = 0  # graphs captured again for a grown budget
+        self.reruns = 0  # stages run again after an overflow
+        self._stages: list[tuple[tuple, _PoseOptimiser]] = []  # (key, stage)
+
+    def run(self, frozen: GaussianMap, rgb, depth, intrinsics: Intrinsics, init_w2c, cfg: TrackingConfig,
+            settings: RenderSettings, init_exposure: torch.Tensor | None) -> TrackingResult:
+        """_optimise_pose's stage through the kept loop."""
+        key = (intrinsics, cfg, settings, tuple(depth.shape), depth.device, frozen.features.shape[1])
+        at = next((i for i, (k, _) in enumerate(self._stages) if k == key), None)  # configs compare, not hash
+        stage = None if at is None else self._stages.pop(at)[1]
+        if stage is not None and len(frozen) > stage.slots:
+            stage.graph.close()
+            stage = None
+        for attempt in range(3):
+            if stage is None:
+                budget = IntersectionBudget(self.headroom, reuse_buffers=True, refit=self.refit)
+                stage = _PoseOptimiser(frozen, rgb, depth, intrinsics, cfg, settings, budget,
+                                       slots=max(1, math.ceil(self.spare * len(frozen))))
+                self.builds += 1
+            if not any(s is stage for _, s in self._stages):
+                self._stages.append((key, stage))
+            stage.budget.begin()
+            capacity = stage.budget.capacity
+            stage.load(frozen, rgb, depth, init_w2c, init_exposure)
+            if stage.budget.capacity != capacity and capacity > 0:
+                stage.graph.close()  # the render buffers were re-sized for the grown budget
+                self.recaptures += 1
+            result = stage.run(init_w2c)
+            if stage.budget.end():
+                return result
+            self.reruns += 1
+            stage.graph.close()
+        self.close()
+        return _optimise_pose(frozen, rgb, depth, intrinsics, init_w2c, cfg, settings, None, init_exposure)
+
+    def close(self) -> None:
+        """Destroy the graphs and free the slots; a later call makes them again."""
+        for _, stage in self._stages:
+            stage.graph.close()
+        self._stages = []

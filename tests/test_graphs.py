@@ -403,3 +403,93 @@ def test_cuda_mapping_graphs_replay_across_calls_and_map_as_fresh_iterations_do(
             assert (ga.color - gb.color).abs().mean() < 2e-3
             assert (ga.depth - gb.depth).abs().mean() < 2e-3
     kept.close()
+
+
+def _track_sequence(device: str, graphs, coarse_iters: int = 4, exposure: bool = False, extra: int = 300):
+    """track_frame over three frames whose map grows and shrinks between them, as the SLAM loop's
+    frames meet it, with ``graphs`` (TrackingGraphs or None). Returns the results."""
+    gmap = wall_map().to(device)
+    more = wall_map(3).to(device).select(torch.arange(extra, device=device))
+    cfg = TrackingConfig(iters=10, lr_rotation=1e-3, lr_translation=1e-3, early_stop_patience=0, exposure=exposure,
+                         coarse_iters=coarse_iters)
+    results = []
+    for step, truth in (("first", small_motion(0.03, 0.02)), ("grow", small_motion(0.05, 0.01)),
+                        ("shrink", small_motion(0.02, 0.03))):
+        if step == "grow":
+            gmap = gmap.concat(more)
+        elif step == "shrink":
+            gmap = gmap.select(torch.arange(len(gmap), device=device) % 4 != 0)
+        out = render_map(gmap, truth.to(device), K)
+        rgb, depth = out.color.detach(), (out.normalized_depth * (out.silhouette > 0.5)).detach()
+        results.append(tracking.track_frame(gmap, rgb, depth, K, torch.eye(4, device=device), cfg,
+                                            RenderSettings(check_inputs=False), graphs=graphs))
+    return results
+
+
+@pytest.mark.parametrize("exposure", [False, True])
+def test_tracking_graphs_kept_across_calls_track_as_fresh_stages_do(exposure):
+    """On the CPU, the kept map slots, frame, pose, Adam state and budget give bit for bit what
+    each call's fresh stages give, coarse and fine."""
+    kept = tracking.TrackingGraphs()
+    with_graphs = _track_sequence("cpu", kept, exposure=exposure)
+    fresh = _track_sequence("cpu", None, exposure=exposure)
+    assert kept.builds == 2  # a coarse and a fine stage, each kept over the three frames
+    for a, b in zip(with_graphs, fresh):
+        assert torch.equal(a.w2c, b.w2c) and torch.equal(a.exposure, b.exposure)
+        assert a.loss == b.loss and a.initial_loss == b.initial_loss and a.iterations == b.iterations
+    assert not torch.equal(with_graphs[0].w2c, torch.eye(4))
+    kept.close()
+
+
+def test_tracking_graphs_keep_their_render_buffers_across_calls():
+    """Each call's render at the initial pose counts the intersections (the budget calibrates);
+    unless the count outgrew the budget's margin, that render must leave the buffers the stage's
+    graph replays over as they are (sized to the count, it replaced them: an illegal address on an
+    H200 in room0's tracking)."""
+    kept = tracking.TrackingGraphs()
+    seen = []
+    real_run = tracking.TrackingGraphs.run
+
+    def recording_run(self, *args, **kwargs):
+        result = real_run(self, *args, **kwargs)
+        seen.append({k: id(v) for k, v in self._stages[-1][1].budget.buffers.items()})
+        return result
+
+    tracking.TrackingGraphs.run = recording_run
+    try:
+        _track_sequence("cpu", kept, coarse_iters=0)
+    finally:
+        tracking.TrackingGraphs.run = real_run
+    assert kept.builds == 1 and kept.recaptures == 0 and kept.reruns == 0 and len(seen) == 3
+    for before, after in zip(seen, seen[1:]):
+        assert all(after[name] == ident for name, ident in before.items()), "a kept graph's buffer was replaced"
+
+
+def test_tracking_graphs_are_made_again_when_the_map_outgrows_them_and_grow_their_budget():
+    kept = tracking.TrackingGraphs(spare=1.1, headroom=1.0, refit=1.0)  # 2,080 then 2,480 Gaussians: past 1.1 x 2,080
+    with_graphs = _track_sequence("cpu", kept, coarse_iters=0, extra=400)
+    fresh = _track_sequence("cpu", None, coarse_iters=0, extra=400)
+    assert kept.builds == 2 and kept.recaptures + kept.reruns >= 1  # budgets sized by one render: later ones need more
+    for a, b in zip(with_graphs, fresh):
+        assert torch.equal(a.w2c, b.w2c) and a.loss == b.loss
+
+
+@CUDA
+def test_cuda_tracking_graphs_replay_across_calls_and_track_as_fresh_stages_do(monkeypatch):
+    made = _recording_step_graphs(monkeypatch, tracking)
+    kept = tracking.TrackingGraphs()
+    with_graphs = _track_sequence("cuda", kept)
+    assert kept.builds == 2 and len(made) == 2 and kept.recaptures == 0  # one graph per stage for the three calls
+    assert all(g.enabled and g.replays == g._calls - 1 for g in made) and made[1]._calls == 30
+    fresh = _track_sequence("cuda", None)
+    for a, b in zip(with_graphs, fresh):
+        assert a.iterations == b.iterations
+        assert a.loss == pytest.approx(b.loss, rel=1e-5)
+        assert torch.allclose(a.w2c, b.w2c, atol=1e-5)
+    kept.close()
+
+
+@pytest.mark.parametrize("kwargs", [{"spare": 0.9}, {"headroom": 1.05}, {"refit": 0.9}])
+def test_tracking_graphs_reject_bad_margins(kwargs):
+    with pytest.raises(ValueError, match="TrackingGraphs needs"):
+        tracking.TrackingGraphs(**kwargs)

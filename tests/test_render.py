@@ -537,6 +537,31 @@ def test_a_companion_budgets_overflow_fails_its_parent(device):
 def test_budget_rejects_headroom_below_one():
     with pytest.raises(ValueError, match="headroom"):
         IntersectionBudget(headroom=0.5)
+    for refit in (0.9, 2.5):
+        with pytest.raises(ValueError, match="refit"):
+            IntersectionBudget(headroom=2.0, refit=refit)
+
+
+def test_budget_refit_re_sizes_only_past_its_margin():
+    """A calibrating render keeps the capacity while the count is within refit x of it (a kept
+    graph's buffers stay), and sizes it to headroom x the count once the count outgrows that."""
+    scene = random_scene(12, n=200)
+    w2c = torch.eye(4)
+
+    def capacities(refit):
+        budget, seen = IntersectionBudget(headroom=1.5, refit=refit), []
+        for n in (100, 110, 200):  # 110 meet a few more intersections than 100, 200 many more
+            budget.begin()
+            render(**{k: v[:n] for k, v in scene.items()}, w2c=w2c, intrinsics=K, budget=budget)
+            assert budget.end()
+            seen.append(budget.capacity)
+        return seen
+
+    every_growth = capacities(refit=1.5)  # the default: sized again whenever the count grew
+    assert every_growth[0] < every_growth[1] < every_growth[2]
+    margin = capacities(refit=1.1)
+    assert margin[0] == every_growth[0] and margin[1] == margin[0]  # within 1.5 / 1.1 of the first count
+    assert margin[2] == every_growth[2]
 
 
 def test_non_finite_gaussians_are_culled_not_binned():
