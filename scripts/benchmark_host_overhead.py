@@ -1,13 +1,14 @@
 #!/usr/bin/env python
-"""Host time of one tracking and one mapping iteration: a frame so small (64 Gaussians, 16x16
-pixels) that the kernels cost next to nothing, leaving Python, Warp launches, array
-allocations and autograd.
+"""Host time of one tracking and one mapping iteration, and of one view of the Gaussian budget's
+scoring (``mapping.contributions``): a frame so small (64 Gaussians, 16x16 pixels) that the
+kernels cost next to nothing, leaving Python, Warp launches, array allocations and autograd.
 
     python scripts/benchmark_host_overhead.py --device cpu
 
 On the GPU a TUM tracking iteration is about 1.5 ms of kernels inside 5.4-5.9 ms
 (docs/benchmarks.md): this overhead is what bounds it. Prints the best of --repeats runs of
-``track_frame`` / ``map_frames`` with --iters iterations each, in ms per iteration.
+``track_frame`` / ``map_frames`` with --iters iterations each, in ms per iteration, and of
+``contributions`` over --iters views, in ms per view.
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ def main() -> None:
     from stamics_warp.config import MappingConfig, TrackingConfig
     from stamics_warp.gaussians import GaussianMap
     from stamics_warp.keyframes import Keyframe
-    from stamics_warp.mapping import map_frames
+    from stamics_warp.mapping import contributions, map_frames
     from stamics_warp.render import RenderSettings, render_map
     from stamics_warp.tracking import track_frame
 
@@ -68,6 +69,7 @@ def main() -> None:
 
     tracking = best_of(lambda: track_frame(gmap, rgb, depth, K, eye, track_cfg, settings))
     mapping = best_of(lambda: map_frames(gmap, frames, K, map_cfg, settings, torch.Generator().manual_seed(0)))
+    scoring = best_of(lambda: contributions(gmap, [eye] * args.iters, K, RenderSettings()))
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     graphs = "" if device.type == "cpu" else (", eager" if args.no_cuda_graphs else ", CUDA graphs")
     print(f"\n{name}, 64 Gaussians, 16x16 pixels, best of {args.repeats} x {args.iters} iterations{graphs}\n")
@@ -75,6 +77,7 @@ def main() -> None:
     print("|---|---|")
     print(f"| tracking | {tracking:.3f} |")
     print(f"| mapping | {mapping:.3f} |")
+    print(f"| budget scoring, per view | {scoring:.3f} |")
 
 
 if __name__ == "__main__":

@@ -533,23 +533,34 @@ def contributions(gmap: GaussianMap, views: list[torch.Tensor], intrinsics: Intr
     exactly the gradient of the view's summed first colour channel with respect to c_i: one
     forward and backward of the rasterizer per view, and no kernel of its own.
 
+    The views' renders share an ``IntersectionBudget`` (run_with_budget: an overflowing view
+    reruns the series with a grown budget), and only the first checks the inputs: the budget's
+    scoring of up to ``budget_max_views`` views ran two host syncs a view otherwise (the count,
+    the finiteness check). A budget's render is the exactly sized one, bit for bit.
+
     Args:
         gmap: the map (N Gaussians).
         views: [4, 4] world-to-camera poses.
     Returns:
         [N] float32 on the map's device, the largest contribution over the views.
     """
-    best = torch.zeros(len(gmap), device=gmap.device)
     if len(gmap) == 0:
-        return best
+        return torch.zeros(0, device=gmap.device)
     means, log_radii, opacity_logits = gmap.means.detach(), gmap.log_radii.detach(), gmap.opacity_logits.detach()
-    for w2c in views:
-        colors = torch.zeros_like(gmap.colors, requires_grad=True)  # [N, 3]: only their gradient is read
-        with torch.enable_grad():
-            out = render(means, log_radii, opacity_logits, colors, None, w2c.detach(), intrinsics, settings)
-            (weights,) = torch.autograd.grad(out.color[..., 0].sum(), colors)
-        best = torch.maximum(best, weights[:, 0])
-    return best
+    unchecked = dataclasses.replace(settings, check_inputs=False)  # the same map each view: checked once
+
+    def series(budget: IntersectionBudget | None) -> torch.Tensor:
+        best = torch.zeros(len(gmap), device=gmap.device)  # [N]
+        for k, w2c in enumerate(views):
+            colors = torch.zeros_like(gmap.colors, requires_grad=True)  # [N, 3]: only their gradient is read
+            with torch.enable_grad():
+                out = render(means, log_radii, opacity_logits, colors, None, w2c.detach(), intrinsics,
+                             settings if k == 0 else unchecked, budget)
+                (weights,) = torch.autograd.grad(out.color[..., 0].sum(), colors)
+            best = torch.maximum(best, weights[:, 0])
+        return best
+
+    return run_with_budget(series, headroom=1.5)  # the first view calibrates it; the others differ a little
 
 
 def budget_views(poses: list[torch.Tensor], frame: int, keyframe_every: int, max_views: int = 0) -> list[torch.Tensor]:

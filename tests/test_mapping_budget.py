@@ -9,6 +9,7 @@ import warp as wp
 from stamics_warp.camera import Intrinsics, pose_matrix
 from stamics_warp.config import MappingConfig, load_config
 from stamics_warp.gaussians import GaussianMap
+import stamics_warp.mapping as mapping_module
 from stamics_warp.mapping import budget_views, contributions, map_budget
 from stamics_warp.render import RenderSettings, render
 from stamics_warp.render_reference import render_reference
@@ -160,3 +161,34 @@ def test_a_surface_only_an_old_keyframe_saw_survives_the_budget():
     assert int(on_left.sum()) > len(wall) // 4 and int((~on_left).sum()) > len(wall) // 4  # both walls keep a share
     kept, _ = map_budget(gmap, cfg, [poses[7]], K, RenderSettings())
     assert torch.equal(kept.means, right)  # the current view alone: the left wall goes whole
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_contributions_through_a_budget_equal_exactly_sized_renders(device, monkeypatch):
+    """contributions renders its views through one IntersectionBudget sized by the first view:
+    a later view meeting many more intersections (the camera close to the Gaussians) overflows
+    it and the series reruns; the result is bit for bit that of exactly sized renders."""
+    gmap = random_map(3, n=120, device=device)
+    far = pose_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 3.0])).to(device)
+    views = [far, torch.eye(4, device=device),
+             pose_matrix(torch.tensor([0.99, 0.05, 0.1, 0.0]), torch.tensor([0.1, 0.0, 0.8])).to(device)]
+    calls = []
+    real = mapping_module.run_with_budget
+
+    def counting(series, headroom=1.25, attempts=3):
+        def counted(budget):
+            calls.append(budget is not None)
+            return series(budget)
+        return real(counted, headroom, attempts)
+
+    monkeypatch.setattr(mapping_module, "run_with_budget", counting)
+    got = contributions(gmap, views, K, RenderSettings())
+    assert len(calls) >= 2 and calls[0]  # the first view's budget did not hold the nearer ones: a rerun
+    settings = RenderSettings()
+    want = torch.zeros(len(gmap), device=device)
+    for w2c in views:
+        colors = gmap.colors.detach().clone().zero_().requires_grad_(True)
+        out = render(gmap.means, gmap.log_radii, gmap.opacity_logits, colors, None, w2c, K, settings)
+        (weights,) = torch.autograd.grad(out.color[..., 0].sum(), colors)
+        want = torch.maximum(want, weights[:, 0])
+    assert torch.equal(got, want)
