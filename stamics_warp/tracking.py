@@ -417,14 +417,13 @@ class TrackingGraphs:
         if stage is not None and len(frozen) > stage.slots:
             stage.graph.close()
             stage = None
-        for attempt in range(3):
-            if stage is None:
-                budget = IntersectionBudget(self.headroom, reuse_buffers=True, refit=self.refit)
-                stage = _PoseOptimiser(frozen, rgb, depth, intrinsics, cfg, settings, budget,
-                                       slots=max(1, math.ceil(self.spare * len(frozen))))
-                self.builds += 1
-            if not any(s is stage for _, s in self._stages):
-                self._stages.append((key, stage))
+        if stage is None:
+            budget = IntersectionBudget(self.headroom, reuse_buffers=True, refit=self.refit)
+            stage = _PoseOptimiser(frozen, rgb, depth, intrinsics, cfg, settings, budget,
+                                   slots=max(1, math.ceil(self.spare * len(frozen))))
+            self.builds += 1
+        self._stages.append((key, stage))
+        for _ in range(3):
             stage.budget.begin()
             capacity = stage.budget.capacity
             stage.load(frozen, rgb, depth, init_w2c, init_exposure)
