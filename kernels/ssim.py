@@ -10,6 +10,9 @@ to the three window sums that involve x (mu_x, g*x^2, g*xy); the backward spread
 the window (the transposed filtering) and applies the chain rule
     dSSIM/dx_p = sum_q g(q - p) (ds/dmu_x + 2 x_p ds/d(g*x^2) + y_p ds/d(g*xy)) / (number of outputs).
 The reference image y gets no gradient. Images are [H, W, C] float32 in row-major order.
+With ``clamp`` set, x is read as min(max(x, 0), hi) and its gradient is zero where that changed
+it (x < 0 or x > hi), as ``x.clamp(0, hi)`` and its autograd would give, without the five
+element-wise launches (the clamp, the comparisons, the select) those take over the image.
 """
 import warp as wp
 
@@ -19,6 +22,8 @@ def ssim_rows(
     x: wp.array3d(dtype=float),  # [H, W, C] image
     y: wp.array3d(dtype=float),  # [H, W, C] reference
     g: wp.array(dtype=float),  # [w] window
+    clamp: int,  # read x clamped to [0, hi]
+    hi: float,
     rows: wp.array4d(dtype=float),  # [5, H, Wo, C] horizontal window sums of x, y, x^2, y^2, xy
 ):
     r, q, c = wp.tid()
@@ -29,6 +34,8 @@ def ssim_rows(
     sxy = float(0.0)
     for j in range(g.shape[0]):
         a = x[r, q + j, c]
+        if clamp != 0:
+            a = wp.min(wp.max(a, 0.0), hi)
         b = y[r, q + j, c]
         w = g[j]
         sx += w * a
@@ -107,7 +114,10 @@ def ssim_backward_rows(
     x: wp.array3d(dtype=float),  # [H, W, C]
     y: wp.array3d(dtype=float),  # [H, W, C]
     g: wp.array(dtype=float),  # [w]
-    scale: float,  # d loss / d SSIM over the number of outputs
+    scale: float,  # d SSIM / d s: one over the number of outputs
+    grad_out: wp.array(dtype=float),  # [1] d loss / d SSIM, read on the device
+    clamp: int,  # x was read clamped to [0, hi] (ssim_rows)
+    hi: float,
     grad_x: wp.array3d(dtype=float),  # [H, W, C]
 ):
     r, p, c = wp.tid()
@@ -122,4 +132,9 @@ def ssim_backward_rows(
             a += w * cols[0, r, qo, c]
             b += w * cols[1, r, qo, c]
             d += w * cols[2, r, qo, c]
-    grad_x[r, p, c] = scale * (a + 2.0 * x[r, p, c] * b + y[r, p, c] * d)
+    xv = x[r, p, c]
+    if clamp != 0:
+        if xv < 0.0 or xv > hi:
+            grad_x[r, p, c] = 0.0
+            return
+    grad_x[r, p, c] = scale * (a + 2.0 * xv * b + y[r, p, c] * d) * grad_out[0]

@@ -5,7 +5,8 @@ tracking L1.
 valid-window definition; the metric stays the plain PyTorch reference the tests compare with)
 but runs as four Warp kernels with an explicit backward (kernels/ssim.py) instead of ten
 convolutions and some thirty element-wise operations, each with its autograd node: inside the
-mapping loop, which evaluates it once per iteration on full-resolution frames.
+mapping loop, which evaluates it once per iteration on full-resolution frames (with
+``clamp=True`` the render's clamp to [0, 1] happens inside the kernels too).
 ``fused_tracking_loss`` is the tracking L1 (defined in ``stamics_warp.tracking.tracking_loss``)
 in two launches instead of some thirty: the tracking loop spent about 1.5 ms of its 7.5 ms
 iteration on host time between launches (room0, H100; the gain itself is not measured yet).
@@ -36,7 +37,7 @@ def _window(window: int, sigma: float, device: str) -> torch.Tensor:
 
 class _FusedSSIM(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, img, ref, window: int, sigma: float, max_val: float):
+    def forward(ctx, img, ref, window: int, sigma: float, max_val: float, clamp: bool):
         h, w, c = img.shape
         ho, wo = h - window + 1, w - window + 1
         device = warp_device(img.device)
@@ -47,12 +48,13 @@ class _FusedSSIM(torch.autograd.Function):
         partials = torch.empty(3, ho, wo, c, device=img.device)
         with wp.ScopedDevice(device):
             wg = wp.from_torch(g)
-            wp.launch(ssim_rows, dim=(h, wo, c), inputs=[wp.from_torch(x), wp.from_torch(y), wg],
+            wp.launch(ssim_rows, dim=(h, wo, c), inputs=[wp.from_torch(x), wp.from_torch(y), wg, int(clamp), max_val],
                       outputs=[wp.from_torch(rows)])
             wp.launch(ssim_map_and_partials, dim=(ho, wo, c),
                       inputs=[wp.from_torch(rows), wg, (SSIM_K1 * max_val) ** 2, (SSIM_K2 * max_val) ** 2],
                       outputs=[wp.from_torch(ssim_map), wp.from_torch(partials)])
         ctx.save_for_backward(x, y, g, partials)
+        ctx.clamp, ctx.max_val = clamp, max_val
         return ssim_map.mean()
 
     @staticmethod
@@ -68,14 +70,16 @@ class _FusedSSIM(torch.autograd.Function):
             wp.launch(ssim_backward_columns, dim=(h, wo, c), inputs=[wp.from_torch(partials), wg],
                       outputs=[wp.from_torch(cols)])
             # d SSIM / d s = 1 / (number of outputs); grad_out stays on the device (no host read)
+            go = grad_out.detach().reshape(1).to(torch.float32).contiguous()
             wp.launch(ssim_backward_rows, dim=(h, w, c),
-                      inputs=[wp.from_torch(cols), wp.from_torch(x), wp.from_torch(y), wg, 1.0 / (ho * wo * c)],
+                      inputs=[wp.from_torch(cols), wp.from_torch(x), wp.from_torch(y), wg, 1.0 / (ho * wo * c),
+                              wp.from_torch(go), int(ctx.clamp), ctx.max_val],
                       outputs=[wp.from_torch(grad)])
-        return grad * grad_out, None, None, None, None
+        return grad, None, None, None, None, None
 
 
 def fused_ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: float = 1.5,
-               max_val: float = 1.0) -> torch.Tensor:
+               max_val: float = 1.0, clamp: bool = False) -> torch.Tensor:
     """Mean SSIM of two images, differentiable with respect to ``img`` (``ref`` is a constant).
 
     Args:
@@ -84,6 +88,8 @@ def fused_ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: fl
         window: Gaussian window size (odd); H and W must be at least this large.
         sigma: Gaussian standard deviation in pixels.
         max_val: dynamic range of the pixel values.
+        clamp: score ``img.clamp(0, max_val)`` instead (the same value and gradient, bit for bit),
+            the clamp done inside the kernels.
     Returns:
         0-dim tensor, 1 for identical images.
     Raises:
@@ -103,7 +109,7 @@ def fused_ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: fl
         raise ValueError(f"img must be at least {window}x{window} for window={window}, got {img.shape[0]}x{img.shape[1]}")
     if not (sigma > 0 and max_val > 0):
         raise ValueError(f"sigma and max_val must be positive, got {sigma} and {max_val}")
-    return _FusedSSIM.apply(img, ref, window, float(sigma), float(max_val))
+    return _FusedSSIM.apply(img, ref, window, float(sigma), float(max_val), bool(clamp))
 
 
 class _PixelL1(torch.autograd.Function):

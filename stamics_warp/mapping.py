@@ -112,7 +112,7 @@ def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig
     loss = fused_mapping_l1(out.color, out.depth, out.silhouette, rgb, depth, cfg.depth_weight,
                             cfg.color_weight * (1.0 - cfg.ssim_weight), cfg.silhouette_weight)
     if cfg.ssim_weight > 0:
-        loss = loss + cfg.color_weight * cfg.ssim_weight * (1.0 - fused_ssim(out.color.clamp(0, 1), rgb))
+        loss = loss + cfg.color_weight * cfg.ssim_weight * (1.0 - fused_ssim(out.color, rgb, clamp=True))
     return loss
 
 

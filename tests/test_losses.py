@@ -213,3 +213,23 @@ def test_fused_semantic_l1_rejects_bad_input():
         fused_semantic_l1(features, silhouette, ids, lut, table[:, :4], 0.3)
     with pytest.raises(ValueError, match="features"):
         fused_semantic_l1(features.double(), silhouette, ids, lut, table, 0.3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_clamp_inside_the_kernels_equals_torchs_clamp_bit_for_bit(device):
+    """fused_ssim(img, ref, clamp=True) is fused_ssim(img.clamp(0, 1), ref), value and gradient,
+    with pixels below 0, above 1 and exactly on both bounds (whose gradient torch's clamp keeps)."""
+    img, ref = (t.to(device) for t in image_pair(4))
+    img = img * 1.4 - 0.2  # about a quarter of the pixels outside [0, 1]
+    img.view(-1)[:40:4] = 0.0
+    img.view(-1)[1:40:4] = 1.0
+    assert (img < 0).any() and (img > 1).any()
+    a = img.clone().requires_grad_(True)
+    value = fused_ssim(a, ref, clamp=True)
+    (-0.7 * value).backward()  # a weight, as mapping_loss's, reaches the kernel on the device
+    b = img.clone().requires_grad_(True)
+    expected = fused_ssim(b.clamp(0, 1), ref)
+    (-0.7 * expected).backward()
+    assert torch.equal(value, expected)
+    assert torch.equal(a.grad, b.grad)
+    assert (a.grad[(img < 0) | (img > 1)] == 0).all() and (a.grad[img == 0.0] != 0).any()
