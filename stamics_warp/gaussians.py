@@ -23,6 +23,18 @@ PARAM_NAMES = ("means", "log_radii", "opacity_logits", "colors", "features")
 EMPTY_SLOT = {"means": 0.0, "log_radii": 0.0, "opacity_logits": -40.0, "colors": 0.0, "features": 0.0}
 
 
+def fill_slots(slots: dict[str, torch.Tensor], gmap: "GaussianMap") -> None:
+    """Copy ``gmap``'s parameters into the first rows of ``slots`` (name -> [S, ...] tensor, S >=
+    len(gmap)) and ``EMPTY_SLOT`` into the rest, in place (no autograd)."""
+    n = len(gmap)
+    with torch.no_grad():
+        for name in PARAM_NAMES:
+            if n > slots[name].shape[0]:
+                raise ValueError(f"a map of {n:,} Gaussians does not fit {slots[name].shape[0]:,} slots")
+            slots[name][:n].copy_(getattr(gmap, name))
+            slots[name][n:].fill_(EMPTY_SLOT[name])
+
+
 @dataclass
 class GaussianMap:
     """N isotropic Gaussians.

@@ -78,6 +78,16 @@ def _end_failed_capture(device: torch.device, pool) -> None:
     torch._C._cuda_releasePool(index, pool)  # the graph never held it (no capture ended), so no one else frees it
 
 
+def clear_optimiser_state(opt: torch.optim.Optimizer) -> None:
+    """Zero an optimiser's state tensors in place (Adam: the step counts and moments), so a kept
+    loop's next call starts as a fresh optimiser would, on the memory its graph replays over."""
+    with torch.no_grad():
+        for state in opt.state.values():
+            for value in state.values():
+                if isinstance(value, torch.Tensor):
+                    value.zero_()
+
+
 class StepGraph:
     """Runs ``step`` (one optimisation iteration) eagerly once, then as the replay of a CUDA graph.
 

@@ -19,8 +19,8 @@ import torch
 
 from stamics_warp.camera import Intrinsics
 from stamics_warp.config import DensifyConfig, InitConfig, MappingConfig
-from stamics_warp.gaussians import EMPTY_SLOT, PARAM_NAMES, GaussianMap
-from stamics_warp.graphs import StepGraph, can_replay
+from stamics_warp.gaussians import PARAM_NAMES, GaussianMap, fill_slots
+from stamics_warp.graphs import StepGraph, can_replay, clear_optimiser_state
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
 from stamics_warp.render import IntersectionBudget, RenderOutput, RenderSettings, render, render_map, run_with_budget
@@ -363,19 +363,10 @@ class _MapOptimiser:
     def load(self, gmap: GaussianMap, frames: list[Keyframe]) -> None:
         """Put ``gmap`` into the slots (the rest emptied) and ``frames[-1]`` into the frame
         buffers, and clear Adam's state: the start of a fresh optimisation, in the same memory."""
-        n = len(gmap)
-        if n > self.slots:
-            raise ValueError(f"a map of {n:,} Gaussians does not fit {self.slots:,} slots")
-        with torch.no_grad():
-            for name in PARAM_NAMES:
-                self.params[name][:n].copy_(getattr(gmap, name))
-                self.params[name][n:].fill_(EMPTY_SLOT[name])  # Adam leaves them as they are: zero gradients
-            for opt in self.optimisers:
-                for state in opt.state.values():  # step counts and moments: Adam's first step again
-                    for value in state.values():
-                        if isinstance(value, torch.Tensor):
-                            value.zero_()
-        self.count = n
+        fill_slots(self.params, gmap)  # Adam leaves the empty ones as they are: zero gradients
+        for opt in self.optimisers:
+            clear_optimiser_state(opt)  # Adam's first step again
+        self.count = len(gmap)
 
     def _load_frame(self, kf: Keyframe) -> None:
         self.frame_rgb.copy_(kf.rgb)

@@ -23,8 +23,8 @@ import torch
 from stamics_warp.camera import Intrinsics, pose_matrix, rotmat_to_quat
 from stamics_warp.config import TrackingConfig
 from stamics_warp.exposure import expose, identity_exposure
-from stamics_warp.gaussians import EMPTY_SLOT, PARAM_NAMES, GaussianMap
-from stamics_warp.graphs import StepGraph, can_replay
+from stamics_warp.gaussians import PARAM_NAMES, GaussianMap, fill_slots
+from stamics_warp.graphs import StepGraph, can_replay, clear_optimiser_state
 from stamics_warp.losses import fused_tracking_loss, semantic_l1
 from stamics_warp.render import IntersectionBudget, RenderSettings, render_map, run_with_budget
 
@@ -331,14 +331,10 @@ class _PoseOptimiser:
              init_exposure: torch.Tensor | None, semantic: SemanticTrackingTarget | None = None) -> None:
         """Refill the map, frame, pose, exposure and records, clear Adam's state, and choose the
         pixel set at the initial pose (a render; it checks the inputs and sizes a calibrating budget)."""
-        n, cfg = len(frozen), self.cfg
-        if n > self.slots:
-            raise ValueError(f"a map of {n:,} Gaussians does not fit {self.slots:,} slots")
-        device = self.depth.device
+        cfg, device = self.cfg, self.depth.device
+        fill_slots({name: getattr(self.map, name) for name in PARAM_NAMES}, frozen)
+        clear_optimiser_state(self.opt)  # Adam's first step again
         with torch.no_grad():
-            for name in PARAM_NAMES:
-                getattr(self.map, name)[:n].copy_(getattr(frozen, name))
-                getattr(self.map, name)[n:].fill_(EMPTY_SLOT[name])
             self.rgb.copy_(rgb)
             self.depth.copy_(depth)
             q0, t0 = quat_trans_from_w2c(init_w2c)
@@ -346,10 +342,6 @@ class _PoseOptimiser:
             self.t.copy_(t0)
             self.e0 = identity_exposure(device) if init_exposure is None else init_exposure.detach().to(device)
             self.e.copy_(self.e0)
-            for state in self.opt.state.values():  # step counts and moments: Adam's first step again
-                for value in state.values():
-                    if isinstance(value, torch.Tensor):
-                        value.zero_()
             self.done.zero_()
             if semantic is not None:
                 self.codes.copy_(semantic.codes)
