@@ -167,9 +167,11 @@ def test_a_surface_only_an_old_keyframe_saw_survives_the_budget():
 def test_contributions_through_a_budget_equal_exactly_sized_renders(device, monkeypatch):
     """contributions renders its views through one IntersectionBudget sized by the first view:
     a later view meeting many more intersections (the camera close to the Gaussians) overflows
-    it and the series reruns; the result is bit for bit that of exactly sized renders."""
+    it and the series reruns; the result is that of exactly sized renders (bit for bit on the CPU)."""
     gmap = random_map(3, n=120, device=device)
-    far = pose_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 3.0])).to(device)
+    # 10 m away: few intersections even in CUDA's 16-pixel tiles (at 5 m the nearer views fitted
+    # the far view's budget there, 9 tiles in all: no rerun; H200)
+    far = pose_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 8.0])).to(device)
     views = [far, torch.eye(4, device=device),
              pose_matrix(torch.tensor([0.99, 0.05, 0.1, 0.0]), torch.tensor([0.1, 0.0, 0.8])).to(device)]
     calls = []
@@ -191,4 +193,7 @@ def test_contributions_through_a_budget_equal_exactly_sized_renders(device, monk
         out = render(gmap.means, gmap.log_radii, gmap.opacity_logits, colors, None, w2c, K, settings)
         (weights,) = torch.autograd.grad(out.color[..., 0].sum(), colors)
         want = torch.maximum(want, weights[:, 0])
-    assert torch.equal(got, want)
+    if device == "cpu":
+        assert torch.equal(got, want)
+    else:  # CUDA's atomic adds sum a Gaussian's weights in any order
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
