@@ -224,6 +224,18 @@ def highest_bit(m: int) -> int:
 
 
 @wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __popc((unsigned)m);
+#else
+    return __builtin_popcount((unsigned)m);
+#endif
+""")
+def bit_count(m: int) -> int:
+    """Number of set bits of ``m`` (as unsigned)."""
+    ...
+
+
+@wp.func_native("""
     return (int)((unsigned)m & ~(1u << b));
 """)
 def clear_bit(m: int, b: int) -> int:

@@ -159,6 +159,7 @@ def make_projection_kernels(scalar=wp.float32):
         fx: scalar,
         fy: scalar,
         dilation: scalar,
+        one_scale: int,  # grad_sigma holds the rasterizer's one-scale sum in x (no dilation; rasterize.py)
         grad_xy: wp.array(dtype=vec2),  # [N]
         grad_sigma: wp.array(dtype=vec2),  # [N]
         grad_depth: wp.array(dtype=scalar),  # [N]
@@ -184,19 +185,25 @@ def make_projection_kernels(scalar=wp.float32):
         r = wp.exp(log_radii[i])
         g_uv = grad_xy[i]
         g_s = grad_sigma[i]
-        if dilation != scalar(0.0):
-            # sigma = sqrt(a^2 + dilation) with a = f r / z: d sigma / d a = a / sigma
-            ax = fx * r * inv_z
-            ay = fy * r * inv_z
-            g_s = vec2(g_s[0] * ax / wp.sqrt(ax * ax + dilation), g_s[1] * ay / wp.sqrt(ay * ay + dilation))
-        # u = fx x / z + cx, v = fy y / z + cy, sx = fx r / z, sy = fy r / z, depth = z
+        # g_a = d loss / d (r / z) = fx dL/dsx + fy dL/dsy, with sx = fx r / z, sy = fy r / z
+        g_a = scalar(0.0)
+        if one_scale != 0:
+            g_a = g_s[0] * z / r  # the rasterizer summed g_a r / z
+        else:
+            if dilation != scalar(0.0):
+                # sigma = sqrt(a^2 + dilation) with a = f r / z: d sigma / d a = a / sigma
+                ax = fx * r * inv_z
+                ay = fy * r * inv_z
+                g_s = vec2(g_s[0] * ax / wp.sqrt(ax * ax + dilation), g_s[1] * ay / wp.sqrt(ay * ay + dilation))
+            g_a = g_s[0] * fx + g_s[1] * fy
+        # u = fx x / z + cx, v = fy y / z + cy, depth = z
         gpx = g_uv[0] * fx * inv_z
         gpy = g_uv[1] * fy * inv_z
-        gpz = grad_depth[i] - inv_z * inv_z * (g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1] + (g_s[0] * fx + g_s[1] * fy) * r)
+        gpz = grad_depth[i] - inv_z * inv_z * (g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1] + g_a * r)
         gp = vec3(gpx, gpy, gpz)
         R = mat33(E[0, 0], E[0, 1], E[0, 2], E[1, 0], E[1, 1], E[1, 2], E[2, 0], E[2, 1], E[2, 2])
         grad_means[i] = wp.transpose(R) * gp
-        grad_log_radii[i] = (g_s[0] * fx + g_s[1] * fy) * inv_z * r
+        grad_log_radii[i] = g_a * inv_z * r
         o = opacity[i]
         grad_opacity_logits[i] = grad_opacity[i] * o * (scalar(1.0) - o)
         if want_pose != 0:

@@ -15,9 +15,12 @@ Backward walks the same Gaussians in reverse from the last one used and recovers
 T_i = T_{i+1} / (1 - alpha_i) from the final transmittance, so nothing per Gaussian-pixel pair
 is stored. The lanes of a CUDA warp walk the list together and sum each Gaussian's gradients
 before adding them to global memory (kernels/lanes.py; identity on the CPU): in mapping one
-reduce-scatter leaves lane l with value l, and the lanes add side by side. When the features'
-loss may not move the geometry (``feature_geometry=False``) the backward carries only the colour
-in its sums behind each Gaussian: fewer registers, more blocks per SM.
+reduce-scatter leaves lane l with value l, and the lanes add side by side. Without screen dilation
+the two screen-space sigmas are one scale r / z times the focal lengths, so the backward sums one
+value for them instead of two (``one_scale``: eight values per Gaussian with colour alone, one
+width-8 reduce-scatter). When the features' loss may not move the geometry
+(``feature_geometry=False``) the backward carries only the colour in its sums behind each
+Gaussian: fewer registers, more blocks per SM.
 
 Two forms of the same two kernels, sharing the per-pair arithmetic (``pair_alpha``,
 ``pair_backward``):
@@ -36,10 +39,16 @@ from typing import Any
 import warp as wp
 
 from stamics_warp.kernels.fastmath import fast_exp, fast_reciprocal
-from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, clear_bit, highest_bit, lane_any, lane_ballot,
+from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, bit_count, clear_bit, highest_bit, lane_any, lane_ballot,
                                         lane_count, lane_index, lane_max, lane_scatter_sum, lowest_bit)
 from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pose_sum_vector
+
+# The full backward's warps whose Gaussian is used by at most this many of their 32 lanes skip the
+# reduce-scatter: each used lane adds its values itself. On room0's first-frame map (H200, 816k
+# Gaussians, 1200x680, colour only) the raster backward took 1.353 ms with none, 1.339 at 1, 1.319
+# at 2 and 1.244 at 4 (docs/benchmarks.md; higher not yet tried)
+DIRECT_LANES = wp.constant(4)
 
 
 @wp.func
@@ -98,11 +107,11 @@ def make_pose_backward_kernel(num_channels: int, tile_size: int = 16, staged: bo
 
 @functools.lru_cache(maxsize=None)
 def _pose_backward_kernel(num_channels: int, tile_size: int, staged: bool, scalar):
-    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, True)[3]()
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, True, False)[3]()
 
 
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32,
-                           feature_geometry: bool = True):
+                           feature_geometry: bool = True, one_scale: bool = False):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
 
     ``feature_geometry=False`` builds a backward in which the feature channels' gradients reach
@@ -113,12 +122,21 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
     ``staged`` builds the shared-memory form, launched with ``wp.launch_tiled(kernel,
     dim=[tiles], block_dim=tile_size ** 2)``; the per-pixel form is launched over
     ``tiles * tile_size ** 2`` threads in blocks of ``tile_size ** 2``. ``scalar``: wp.float32
-    (the renderer's) or wp.float64 (kernels/precision.py). Built once per set of arguments."""
-    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3)[:3]
+    (the renderer's) or wp.float64 (kernels/precision.py). Built once per set of arguments.
+
+    ``one_scale`` builds a backward for renders without screen dilation, where both screen-space
+    sigmas are one scale a = r / z times the focal lengths (sx = fx a, sy = fy a): the loss's
+    gradient with respect to them only matters as fx dL/dsx + fy dL/dsy = S / a, so each pair adds
+    one value, S = g (dx^2 + dy^2), to ``grad_sigma[:, 0]`` instead of two (column 1 stays zero;
+    ``project_gaussians_backward(one_scale=1)`` reads it so). Colour alone then packs eight values
+    per Gaussian and warp, one reduce-scatter of width 8 with no separate sum for the opacity."""
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3,
+                                    one_scale)[:3]
 
 
 @functools.lru_cache(maxsize=None)
-def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar, feature_geometry: bool):
+def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar, feature_geometry: bool,
+                             one_scale: bool):
     vecF = value_vector(num_channels, scalar)
     # the values the geometry gradients see: all, or the colour alone
     vecG = value_vector(num_channels if feature_geometry else 3, scalar)
@@ -129,18 +147,22 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     # float64: the forward and backward of one build share a module, one compilation
     func_module = kernel_module(scalar, f"stamics_warp.kernels.rasterize_float64_{num_channels}_{tile_size}"
                                         f"_{'staged' if staged else 'per_pixel'}"
-                                        f"{'' if feature_geometry else '_colour_geometry'}")
+                                        f"{'' if feature_geometry else '_colour_geometry'}"
+                                        f"{'_one_scale' if one_scale else ''}")
     module = "unique" if func_module is None else func_module
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
     BLOCK = wp.constant(tile_size * tile_size)
     BATCH = wp.constant(tile_size * tile_size)  # Gaussians per shared-memory batch: one per thread
-    # the backward's per-Gaussian sums: 3 + C values and 6 geometry/opacity gradients in one
-    # reduce-scatter while they fit a warp's lanes (kernels/lanes.py)
-    packed_count = num_channels + 6
+    # the backward's per-Gaussian sums: 3 + C values, depth, centre (2), sigma (2, or 1 with
+    # one_scale) and opacity in one reduce-scatter while they fit a warp's lanes (kernels/lanes.py)
+    SIGMAS = wp.constant(1 if one_scale else 2)
+    OPACITY_LANE = wp.constant(num_channels + 3 + SIGMAS)
+    packed_count = num_channels + 4 + SIGMAS
     wide = packed_count > 32
-    # colour alone packs 9: a width-8 scatter and one butterfly sum for the opacity take 14
-    # shuffles, 14 selects and 14 adds per Gaussian and warp where a width-16 one takes 16, 30, 16
+    # colour alone with two sigmas packs 9: a width-8 scatter and one butterfly sum for the
+    # opacity take 14 shuffles, 14 selects and 14 adds per Gaussian and warp where a width-16 one
+    # takes 16, 30, 16 (one_scale: 8 values, the width-8 scatter alone, 9 shuffles)
     opacity_apart = packed_count == 9
     scatter_width = 8 if opacity_apart else min(w for w in SCATTER_WIDTHS if w >= min(packed_count, 32))
     vecP = wp.types.vector(length=scatter_width, dtype=scalar)
@@ -228,8 +250,28 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             g_o = g_a * gauss
             g_q = g_a * a  # d alpha / d gauss = o; d gauss / d (dx, dy) = -gauss (dx, dy)
             g_xy = vec2(g_q * dx * q[2], g_q * dy * q[3])
-            g_s = vec2(g_q * dx * dx * q[2], g_q * dy * dy * q[3])  # d loss / d sigma
+            if wp.static(one_scale):  # fx dL/dsx + fy dL/dsy times a = r / z (see make_rasterize_kernels)
+                g_s = vec2(g_q * (dx * dx + dy * dy), scalar(0.0))
+            else:
+                g_s = vec2(g_q * dx * dx * q[2], g_q * dy * dy * q[3])  # d loss / d sigma
         return T_in, behind + w * val, behind_d + w * d, g_val, g_d, g_o, g_xy, g_s
+
+    @wp.func(module=func_module)
+    def add_values(
+        g: int, want_appearance: int, g_val: vecF, g_d: scalar, g_o: scalar, g_xy: vec2, g_s: vec2,
+        grad_xy: wp.array2d(dtype=scalar), grad_sigma: wp.array2d(dtype=scalar), grad_depth: wp.array(dtype=scalar),
+        grad_opacity: wp.array(dtype=scalar), grad_vals: wp.array2d(dtype=scalar),
+    ):
+        """One thread's atomic adds of Gaussian ``g``'s gradients."""
+        wp.atomic_add(grad_depth, g, g_d)
+        for c in range(2):
+            wp.atomic_add(grad_xy, g, c, g_xy[c])
+        for c in range(SIGMAS):
+            wp.atomic_add(grad_sigma, g, c, g_s[c])
+        if want_appearance != 0:
+            wp.atomic_add(grad_opacity, g, g_o)
+            for ch in range(NUM_CHANNELS):
+                wp.atomic_add(grad_vals, g, ch, g_val[ch])
 
     @wp.func(module=func_module)
     def add_each_sum(
@@ -243,20 +285,15 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         g_d = lane_sum(g_d)
         for c in range(2):
             g_xy[c] = lane_sum(g_xy[c])
+        for c in range(SIGMAS):
             g_s[c] = lane_sum(g_s[c])
         if want_appearance != 0:
             g_o = lane_sum(g_o)
             for ch in range(NUM_CHANNELS):
                 g_val[ch] = lane_sum(g_val[ch])
         if lane == 0:
-            wp.atomic_add(grad_depth, g, g_d)
-            for c in range(2):
-                wp.atomic_add(grad_xy, g, c, g_xy[c])
-                wp.atomic_add(grad_sigma, g, c, g_s[c])
-            if want_appearance != 0:
-                wp.atomic_add(grad_opacity, g, g_o)
-                for ch in range(NUM_CHANNELS):
-                    wp.atomic_add(grad_vals, g, ch, g_val[ch])
+            add_values(g, want_appearance, g_val, g_d, g_o, g_xy, g_s, grad_xy, grad_sigma, grad_depth, grad_opacity,
+                       grad_vals)
 
     @wp.func(module=func_module)
     def write_pair_gradients(
@@ -283,7 +320,15 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             add_each_sum(lane, g, want_appearance, g_val, g_d, g_o, g_xy, g_s,
                          grad_xy, grad_sigma, grad_depth, grad_opacity, grad_vals)
         else:
-            # lanes 0..K-1: colour + features, then depth, centre x/y, sigma x/y, opacity
+            if bit_count(lane_ballot(used)) <= DIRECT_LANES:
+                # few lanes used: each adds its own values (at most DIRECT_LANES adds to an address)
+                # instead of the reduce-scatter's fixed cost
+                if used != 0:
+                    add_values(g, want_appearance, g_val, g_d, g_o, g_xy, g_s, grad_xy, grad_sigma, grad_depth,
+                               grad_opacity, grad_vals)
+                return
+            # lanes 0..K-1: colour + features, then depth, centre x/y, sigma x/y (or the one
+            # scale), opacity
             packed = vecP()
             for ch in range(wp.static(num_channels)):  # unrolled: constant indices keep it in registers
                 packed[ch] = g_val[ch]
@@ -291,14 +336,15 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
             packed[NUM_CHANNELS + 1] = g_xy[0]
             packed[NUM_CHANNELS + 2] = g_xy[1]
             packed[NUM_CHANNELS + 3] = g_s[0]
-            packed[NUM_CHANNELS + 4] = g_s[1]
+            if wp.static(not one_scale):
+                packed[NUM_CHANNELS + 4] = g_s[1]
             if wp.static(opacity_apart):  # lanes 0..7 by the scatter, lane 8 the opacity's own sum
                 s = scatter_all(packed)
                 o = lane_sum(g_o)
-                if lane == NUM_CHANNELS + 5:
+                if lane == OPACITY_LANE:
                     s = o
             else:
-                packed[NUM_CHANNELS + 5] = g_o
+                packed[OPACITY_LANE] = g_o
                 s = scatter_all(packed)
             if lane < NUM_CHANNELS:
                 wp.atomic_add(grad_vals, g, lane, s)
@@ -306,9 +352,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                 wp.atomic_add(grad_depth, g, s)
             elif lane < NUM_CHANNELS + 3:
                 wp.atomic_add(grad_xy, g, lane - NUM_CHANNELS - 1, s)
-            elif lane < NUM_CHANNELS + 5:
+            elif lane < OPACITY_LANE:
                 wp.atomic_add(grad_sigma, g, lane - NUM_CHANNELS - 3, s)
-            elif lane == NUM_CHANNELS + 5:
+            elif lane == OPACITY_LANE:
                 wp.atomic_add(grad_opacity, g, s)
 
     @wp.func(module=func_module)
@@ -816,5 +862,8 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                                                                                            rasterize_backward)
     pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
     # the pose backward in a module of its own in either precision: built on first use only (tracking)
-    return (vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False),
+    # The colour-only backward held to three 256-thread blocks per SM (at most 85 registers): the
+    # one-scale build took 89 and two blocks without it, 76 with it, no spills (ptxas, sm_90)
+    bounds = {"launch_bounds": (tile_size * tile_size, 3)} if staged and num_channels <= 3 else {}
+    return (vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False, **bounds),
             functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False))

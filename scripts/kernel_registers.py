@@ -94,15 +94,18 @@ def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
         for form in forms:
             staged = form == "staged"
             _, forward, _ = make_rasterize_kernels(c, 16, staged)
-            out.append({"kernel": "forward", "values": c, "form": form, "features move geometry": "",
+            out.append({"kernel": "forward", "values": c, "form": form, "features move geometry": "", "one scale": "",
                         "registers": kernel_registers(forward, arch)})
             for feature_geometry in ([True, False] if c > 3 else [True]):
-                _, _, backward = make_rasterize_kernels(c, 16, staged, feature_geometry=feature_geometry)
-                out.append({"kernel": "backward", "values": c, "form": form,
-                            "features move geometry": ("yes" if feature_geometry else "no") if c > 3 else "",
-                            "registers": kernel_registers(backward, arch)})
+                for one_scale in (True, False):
+                    _, _, backward = make_rasterize_kernels(c, 16, staged, feature_geometry=feature_geometry,
+                                                            one_scale=one_scale)
+                    out.append({"kernel": "backward", "values": c, "form": form,
+                                "features move geometry": ("yes" if feature_geometry else "no") if c > 3 else "",
+                                "one scale": "yes" if one_scale else "no (dilation)",
+                                "registers": kernel_registers(backward, arch)})
             out.append({"kernel": "pose backward", "values": c, "form": form, "features move geometry": "",
-                        "registers": kernel_registers(make_pose_backward_kernel(c, 16, staged), arch)})
+                        "one scale": "", "registers": kernel_registers(make_pose_backward_kernel(c, 16, staged), arch)})
     for r in out:
         r["blocks of 256 / SM"] = blocks_per_sm(r["registers"])
     return out

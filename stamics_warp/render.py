@@ -529,8 +529,9 @@ def raster_backward(
         return {"w2c": _pose_backward(st, grad_values, grad_depth, grad_alpha)} if want_pose else {}
     device = st.device
     kern, types = st.kernels, st.kernels.types
+    one_scale = st.settings.screen_dilation == 0.0  # sx = fx r / z, sy = fy r / z: one scale's sum per pair
     vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar,
-                                          feature_geometry=st.settings.feature_geometry_grad)
+                                          feature_geometry=st.settings.feature_geometry_grad, one_scale=one_scale)
     n = st.means.shape[0]
     K = st.intrinsics
     drawn = n > 0 and st.capacity > 0
@@ -575,7 +576,7 @@ def raster_backward(
     wp.launch(
         kern.project_gaussians_backward, dim=n,
         inputs=[st.means, st.log_radii, st.opacity, st.tile_count, st.w2c, K.fx, K.fy,
-                st.settings.screen_dilation, g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
+                st.settings.screen_dilation, int(one_scale), g_xy, g_sigma, g_depth, g_opacity, int(want_pose)],
         outputs=[out["means"], out["log_radii"], out["opacity_logits"], pose_partial],
         device=device, record_tape=False,
     )

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from stamics_warp.kernels.lanes import (SCATTER_WIDTHS, lane_any, lane_count, lane_index, lane_max,
-                                        lane_scatter_sum, lane_sum)
+from stamics_warp.kernels.lanes import (SCATTER_WIDTHS, bit_count, clear_bit, highest_bit, lane_any, lane_count,
+                                        lane_index, lane_max, lane_scatter_sum, lane_sum, lowest_bit)
 
 
 @wp.kernel
@@ -89,3 +89,30 @@ def test_cuda_scatter_sum_gives_lane_l_the_sum_of_value_l(width, scalar):
 def test_scatter_sum_rejects_other_widths():
     with pytest.raises(ValueError, match="width"):
         lane_scatter_sum(4)
+
+
+@wp.kernel
+def _bits(m: wp.array(dtype=int), counts: wp.array(dtype=int), lows: wp.array(dtype=int), highs: wp.array(dtype=int),
+          cleared: wp.array(dtype=int)):
+    i = wp.tid()
+    counts[i] = bit_count(m[i])
+    if m[i] != 0:
+        lows[i] = lowest_bit(m[i])
+        highs[i] = highest_bit(m[i])
+        cleared[i] = clear_bit(m[i], highest_bit(m[i]))
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda:0", marks=pytest.mark.skipif(
+    not wp.is_cuda_available(), reason="no CUDA device"))])
+def test_bit_functions_against_python(device):
+    words = np.array([0, 1, 2, 3, -(2**31), -1, 0x55555555, 0x00F0F000, 12345678, -987654], dtype=np.int32)
+    m = wp.array(words, dtype=int, device=device)
+    outs = [wp.zeros(len(words), dtype=int, device=device) for _ in range(4)]
+    wp.launch(_bits, dim=len(words), inputs=[m], outputs=outs, device=device)
+    counts, lows, highs, cleared = (o.numpy() for o in outs)
+    unsigned = [int(w) & 0xFFFFFFFF for w in words]
+    assert counts.tolist() == [bin(u).count("1") for u in unsigned]
+    for u, low, high, rest in zip(unsigned, lows, highs, cleared):
+        if u:
+            assert low == (u & -u).bit_length() - 1 and high == u.bit_length() - 1
+            assert int(rest) & 0xFFFFFFFF == u & ~(1 << int(high))
