@@ -39,8 +39,8 @@ from typing import Any
 import warp as wp
 
 from stamics_warp.kernels.fastmath import fast_exp, fast_reciprocal
-from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, bit_count, clear_bit, highest_bit, lane_any, lane_ballot,
-                                        lane_count, lane_index, lane_max, lane_scatter_sum, lowest_bit)
+from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, bit_count, clear_bit, highest_bit, lane_any,
+                                        lane_ballot, lane_count, lane_index, lane_max, lane_scatter_sum, lowest_bit)
 from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pose_sum_vector
 
@@ -307,7 +307,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
         The gradient arrays are scalar views ([N, 2] centre and sigma, [N, 3 + C] colour and
         features). On CUDA one reduce-scatter sums every value at once (kernels/lanes.py), lane l
         ending with value l, and the lanes add their values together: coalesced scalar atomics
-        instead of one lane adding 3 + C + 6. Every lane of the warp calls it together."""
+        instead of one lane adding 3 + C + 6. A Gaussian that at most DIRECT_LANES lanes use is
+        added by those lanes directly, each its own values. Every lane of the warp calls it
+        together."""
         if lane_any(used) == 0:
             return
         lane = lane_index()
@@ -863,7 +865,9 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
     # the pose backward in a module of its own in either precision: built on first use only (tracking)
     # The colour-only backward held to three 256-thread blocks per SM (at most 85 registers): the
-    # one-scale build took 89 and two blocks without it, 76 with it, no spills (ptxas, sm_90)
+    # one-scale build took 89 and two blocks without it, 76 with it (80 with the direct adds), no
+    # spills (ptxas, sm_90)
     bounds = {"launch_bounds": (tile_size * tile_size, 3)} if staged and num_channels <= 3 else {}
-    return (vecF, wp.kernel(forward, module=module), wp.kernel(backward, module=module, enable_backward=False, **bounds),
+    return (vecF, wp.kernel(forward, module=module),
+            wp.kernel(backward, module=module, enable_backward=False, **bounds),
             functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False))
