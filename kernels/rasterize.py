@@ -44,12 +44,6 @@ from stamics_warp.kernels.lanes import (LANE_SUM, SCATTER_WIDTHS, bit_count, cle
 from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pose_sum_vector
 
-# The full backward's warps whose Gaussian is used by at most this many of their 32 lanes skip the
-# reduce-scatter: each used lane adds its values itself. On room0's first-frame map (H200, 816k
-# Gaussians, 1200x680, colour only) the raster backward took 1.353 ms with none, 1.339 at 1, 1.319
-# at 2 and 1.244 at 4 (docs/benchmarks.md; higher not yet tried)
-DIRECT_LANES = wp.constant(4)
-
 
 @wp.func
 def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
@@ -107,11 +101,11 @@ def make_pose_backward_kernel(num_channels: int, tile_size: int = 16, staged: bo
 
 @functools.lru_cache(maxsize=None)
 def _pose_backward_kernel(num_channels: int, tile_size: int, staged: bool, scalar):
-    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, True, False)[3]()
+    return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, True, False, 0)[3]()
 
 
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32,
-                           feature_geometry: bool = True, one_scale: bool = False):
+                           feature_geometry: bool = True, one_scale: bool = False, direct_lanes: int = 4):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
 
     ``feature_geometry=False`` builds a backward in which the feature channels' gradients reach
@@ -129,14 +123,18 @@ def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool 
     gradient with respect to them only matters as fx dL/dsx + fy dL/dsy = S / a, so each pair adds
     one value, S = g (dx^2 + dy^2), to ``grad_sigma[:, 0]`` instead of two (column 1 stays zero;
     ``project_gaussians_backward(one_scale=1)`` reads it so). Colour alone then packs eight values
-    per Gaussian and warp, one reduce-scatter of width 8 with no separate sum for the opacity."""
+    per Gaussian and warp, one reduce-scatter of width 8 with no separate sum for the opacity.
+
+    ``direct_lanes``: on CUDA a Gaussian that at most this many of a warp's 32 lanes use is added
+    by those lanes themselves, each its own values, instead of by the reduce-scatter, whose cost
+    is the same for 1 lane or 32 (RenderSettings.direct_lanes; 0: always the reduce-scatter)."""
     return _build_rasterize_kernels(num_channels, tile_size, staged, scalar, feature_geometry or num_channels <= 3,
-                                    one_scale)[:3]
+                                    one_scale, direct_lanes)[:3]
 
 
 @functools.lru_cache(maxsize=None)
 def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, scalar, feature_geometry: bool,
-                             one_scale: bool):
+                             one_scale: bool, direct_lanes: int):
     vecF = value_vector(num_channels, scalar)
     # the values the geometry gradients see: all, or the colour alone
     vecG = value_vector(num_channels if feature_geometry else 3, scalar)
@@ -148,7 +146,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     func_module = kernel_module(scalar, f"stamics_warp.kernels.rasterize_float64_{num_channels}_{tile_size}"
                                         f"_{'staged' if staged else 'per_pixel'}"
                                         f"{'' if feature_geometry else '_colour_geometry'}"
-                                        f"{'_one_scale' if one_scale else ''}")
+                                        f"{'_one_scale' if one_scale else ''}_direct{direct_lanes}")
     module = "unique" if func_module is None else func_module
     TILE_SIZE = wp.constant(tile_size)
     NUM_CHANNELS = wp.constant(num_channels)
@@ -157,6 +155,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     # the backward's per-Gaussian sums: 3 + C values, depth, centre (2), sigma (2, or 1 with
     # one_scale) and opacity in one reduce-scatter while they fit a warp's lanes (kernels/lanes.py)
     SIGMAS = wp.constant(1 if one_scale else 2)
+    DIRECT_LANES = wp.constant(direct_lanes)
     OPACITY_LANE = wp.constant(num_channels + 3 + SIGMAS)
     packed_count = num_channels + 4 + SIGMAS
     wide = packed_count > 32

@@ -304,6 +304,8 @@ class RenderConfig:
         cpu_threads: threads compositing each render on the CPU (RenderSettings.cpu_threads);
             null: one per core this process may use. A CPU run's figures differ in the last
             digits between thread counts and repeat exactly for one count.
+        direct_lanes: a tuning constant of mapping's backward on CUDA (RenderSettings.direct_lanes:
+            a Gaussian used by at most this many of a warp's 32 pixels skips the warp's sum).
     """
 
     tile_size: int | None = None
@@ -311,6 +313,7 @@ class RenderConfig:
     staged: bool | None = None
     cuda_graphs: bool = True
     cpu_threads: int | None = None
+    direct_lanes: int = 4
 
     def __post_init__(self):
         self.settings()  # RenderSettings checks the values
@@ -320,7 +323,8 @@ class RenderConfig:
         from stamics_warp.render import RenderSettings  # noqa: PLC0415  (config stays import-light)
 
         return RenderSettings(check_inputs=check_inputs, tile_size=self.tile_size, screen_dilation=self.screen_dilation,
-                              staged=self.staged, cuda_graphs=self.cuda_graphs, cpu_threads=self.cpu_threads)
+                              staged=self.staged, cuda_graphs=self.cuda_graphs, cpu_threads=self.cpu_threads,
+                              direct_lanes=self.direct_lanes)
 
 
 @dataclass

@@ -70,6 +70,11 @@ class RenderSettings:
             None: one per core this process may use. Results are deterministic for a given
             count and differ between counts in the last bits of the gradients' sums. No effect
             on CUDA.
+        direct_lanes: in the backward to the Gaussians (mapping) on CUDA, a Gaussian that at most
+            this many of a warp's 32 lanes (pixels) use is added by those lanes themselves rather
+            than by the warp's reduce-scatter (kernels/rasterize.py). 0 to 32. On room0's
+            first-frame map (H200) the raster backward took 1.353 ms at 0, 1.339 at 1, 1.319 at 2
+            and 1.244 at 4 (docs/benchmarks.md; more not yet timed). No effect on the CPU.
     """
 
     near: float = 0.01
@@ -83,8 +88,11 @@ class RenderSettings:
     cuda_graphs: bool = True
     feature_geometry_grad: bool = True
     cpu_threads: int | None = None
+    direct_lanes: int = 4
 
     def __post_init__(self):
+        if not (isinstance(self.direct_lanes, int) and 0 <= self.direct_lanes <= 32):
+            raise ValueError(f"RenderSettings.direct_lanes must be an integer in [0, 32], got {self.direct_lanes!r}")
         if self.cpu_threads is not None and not (isinstance(self.cpu_threads, int) and self.cpu_threads >= 1):
             raise ValueError(f"RenderSettings.cpu_threads must be an integer >= 1 or None, got {self.cpu_threads!r}")
         if self.tile_size is not None and not 1 <= self.tile_size <= 32:
@@ -531,7 +539,8 @@ def raster_backward(
     kern, types = st.kernels, st.kernels.types
     one_scale = st.settings.screen_dilation == 0.0  # sx = fx r / z, sy = fy r / z: one scale's sum per pair
     vecF, _, bwd = make_rasterize_kernels(st.num_channels, st.tile, st.staged, st.scalar,
-                                          feature_geometry=st.settings.feature_geometry_grad, one_scale=one_scale)
+                                          feature_geometry=st.settings.feature_geometry_grad, one_scale=one_scale,
+                                          direct_lanes=st.settings.direct_lanes)
     n = st.means.shape[0]
     K = st.intrinsics
     drawn = n > 0 and st.capacity > 0

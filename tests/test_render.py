@@ -1,6 +1,7 @@
 """The Warp rasterizer against the dense PyTorch reference, finite differences and bad input."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -434,17 +435,20 @@ def test_cuda_staged_matches_per_pixel(channels, n):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
+@pytest.mark.parametrize("direct_lanes", [4, 0, 32])
 @pytest.mark.parametrize("seed, channels", [(0, 2), (1, 2), (0, 0), (1, 0)])
-def test_cuda_gradients_match_reference(seed, channels):
+def test_cuda_gradients_match_reference(seed, channels, direct_lanes):
     """CUDA's backward against the float64 reference: with 2 feature channels (a width-16
-    reduce-scatter of the per-Gaussian sums) and colour alone (width 8 and the opacity apart,
-    the warps skipping what misses their pixels: mapping's iterations)."""
+    reduce-scatter of the per-Gaussian sums) and colour alone (one scale: width 8 with the
+    opacity, the warps skipping what misses their pixels: mapping's iterations); Gaussians that
+    few lanes use added by those lanes (4, the default), never (0) or always (32)."""
     params, loss = _params(seed, c=channels), _loss_fn(seed, channels)
     _, g_ref = _evaluate(render_reference, params, loss, torch.float64)
 
     ps = {k: v.detach().cuda().requires_grad_(True) for k, v in params.items()}
     w2c = pose_matrix(ps["quat"], ps["trans"])
-    out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, GRAD_SETTINGS)
+    settings = dataclasses.replace(GRAD_SETTINGS, direct_lanes=direct_lanes)
+    out = render(ps["means"], ps["log_radii"], ps["opacity_logits"], ps["colors"], ps["features"], w2c, K, settings)
     cpu_out = type(out)(*[x.cpu() for x in (out.color, out.depth, out.silhouette, out.features, out.depth_sq)])
     value = loss(cpu_out)
     value.backward()
@@ -730,6 +734,20 @@ def test_cpu_threads_render_like_one_thread(map_grad):
             else:  # per-tile rows summed in one order whatever the thread count: the same bits
                 assert torch.equal(got[name], want), name
         assert torch.equal(g_again[name], g_three[name]), name
+
+
+@pytest.mark.parametrize("bad", [-1, 33, 2.0, None])
+def test_direct_lanes_must_be_an_integer_from_0_to_32(bad):
+    with pytest.raises(ValueError, match="direct_lanes"):
+        RenderSettings(direct_lanes=bad)
+
+
+def test_direct_lanes_choose_the_backward_build():
+    from stamics_warp.kernels.rasterize import make_rasterize_kernels  # noqa: PLC0415
+
+    bwd4 = make_rasterize_kernels(3, 16, True, one_scale=True)[2]  # built, not compiled
+    assert bwd4 is make_rasterize_kernels(3, 16, True, one_scale=True, direct_lanes=RenderSettings().direct_lanes)[2]
+    assert make_rasterize_kernels(3, 16, True, one_scale=True, direct_lanes=0)[2] is not bwd4
 
 
 @pytest.mark.parametrize("bad", [0, -2, 1.5])
