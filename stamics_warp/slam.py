@@ -540,9 +540,11 @@ def run_slam(
 
 def check_step(w2c: torch.Tensor, prev: torch.Tensor, i: int, cfg: SLAMConfig, ckpt_path: Path) -> None:
     """SLAMDiverged when a tracked pose is not finite or jumps further than tracking.max_step_m."""
-    if not bool(torch.isfinite(w2c).all()):
+    # on the host: one copy of 32 numbers (the device's matrix inverses took 3.7 ms a frame, H200)
+    pose, last = torch.stack([w2c.detach(), prev.detach()]).double().cpu().numpy()
+    if not np.isfinite(pose).all():
         raise SLAMDiverged(f"frame {i}: tracking produced a non-finite pose; last good checkpoint: {ckpt_path}")
-    step = float((torch.linalg.inv(w2c)[:3, 3] - torch.linalg.inv(prev)[:3, 3]).norm())
+    step = float(np.linalg.norm(np.linalg.inv(pose)[:3, 3] - np.linalg.inv(last)[:3, 3]))
     if step > cfg.tracking.max_step_m:
         raise SLAMDiverged(f"frame {i}: tracked camera jumped {step:.2f} m in one frame; last good checkpoint: {ckpt_path}")
 

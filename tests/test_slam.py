@@ -475,3 +475,26 @@ def test_an_interrupted_run_says_what_it_keeps_and_resumes_to_the_same_result(sm
     assert main([*args, "--resume"]) == 0
     resumed = np.loadtxt(out / "traj_est.txt")
     assert np.array_equal(resumed, np.loadtxt(full_run.out_dir / "traj_est.txt"))
+
+
+def test_check_step_refuses_non_finite_poses_and_jumps(tmp_path):
+    from stamics_warp.camera import pose_matrix
+    from stamics_warp.config import load_config
+    from stamics_warp.slam import SLAMDiverged, check_step
+
+    cfg = load_config("default")  # tracking.max_step_m 0.5
+    prev = pose_matrix(torch.tensor([0.9, 0.1, 0.3, 0.2]), torch.tensor([0.3, -0.2, 1.0]))
+    rot = pose_matrix(torch.tensor([0.8, 0.6, 0.0, 0.0]), torch.zeros(3))  # a 74 degree turn in place
+    # the step is the camera centres' distance: the same centre under another rotation is no step
+    centre = -prev[:3, :3].T @ prev[:3, 3]
+    turned = rot @ prev
+    check_step(turned, prev, 3, cfg, tmp_path / "checkpoint.pt")
+    moved = prev.clone()
+    moved[:3, 3] -= prev[:3, :3] @ torch.tensor([0.0, 0.6, 0.0])  # the centre 0.6 m along y
+    assert torch.allclose(-moved[:3, :3].T @ moved[:3, 3], centre + torch.tensor([0.0, 0.6, 0.0]), atol=1e-6)
+    with pytest.raises(SLAMDiverged, match=r"frame 3: tracked camera jumped 0\.60 m .*checkpoint\.pt"):
+        check_step(moved, prev, 3, cfg, tmp_path / "checkpoint.pt")
+    nan = prev.clone()
+    nan[0, 3] = float("nan")
+    with pytest.raises(SLAMDiverged, match="frame 4: tracking produced a non-finite pose"):
+        check_step(nan, prev, 4, cfg, tmp_path / "checkpoint.pt")
