@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-# (module, attribute) of the phases, in slam.py's namespace unless a class is named
+# the phases: functions slam.py calls by these names, and the front end's MapSemantics methods
 SLAM_PHASES = ("frame_tensors", "track_frame", "check_step", "render_map", "densify", "keyframe_overlaps", "map_frames",
                "prune", "map_budget", "map_is_finite", "save_checkpoint", "release_cached", "memory_peaks", "warm_up")
 SEMANTIC_PHASES = ("prefetch", "begin", "finish", "label_unlabelled", "recode_merged", "initial_features", "pop_closed",
@@ -74,6 +74,7 @@ class PhaseTimer:
 
 def table(phases: dict[str, Phase], frames: int) -> str:
     lines = ["| phase | calls | s | ms a call | s per frame | self s per frame |", "|---|---|---|---|---|---|"]
+
     def order(key: str) -> list[float]:  # parents before children, the dearest first at each level
         parts = key.split(" > ")
         return [-phases[" > ".join(parts[: i + 1])].total for i in range(len(parts))]
