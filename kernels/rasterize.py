@@ -105,7 +105,7 @@ def _pose_backward_kernel(num_channels: int, tile_size: int, staged: bool, scala
 
 
 def make_rasterize_kernels(num_channels: int, tile_size: int = 16, staged: bool = False, scalar=wp.float32,
-                           feature_geometry: bool = True, one_scale: bool = False, direct_lanes: int = 4):
+                           feature_geometry: bool = True, one_scale: bool = False, direct_lanes: int = 8):
     """Build (vector type, forward kernel, backward kernel) for 3 + C = ``num_channels``.
 
     ``feature_geometry=False`` builds a backward in which the feature channels' gradients reach

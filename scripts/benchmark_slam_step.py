@@ -39,6 +39,7 @@ def main() -> None:
     from stamics_warp.config import load_config
     from stamics_warp.keyframes import Keyframe
     from stamics_warp.mapping import contributions, initial_map, map_frames, mapping_loss
+    from stamics_warp.optim import adam
     from stamics_warp.render import IntersectionBudget, render
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
     from stamics_warp.tracking import quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask, tracking_weights
@@ -111,7 +112,9 @@ def main() -> None:
             weights.append(tracking_weights(tracking_mask(out, depth, cfg.tracking), depth, cfg.tracking))
         return tracking_loss(out, rgb, depth, cfg.tracking, weights[0])
 
-    track_opt = torch.optim.Adam([q, t], lr=1e-3)
+    # the loops' optimiser (stamics_warp.optim.adam) and learning rates
+    track_opt = adam([{"params": [q], "lr": cfg.tracking.lr_rotation}, {"params": [t], "lr": cfg.tracking.lr_translation}],
+                     1e-15, device)
     rows = [("tracking", time_phases(track_render, track_loss, track_opt))]
     # mapping: every Gaussian parameter
     params = {n: v.clone().requires_grad_(True) for n, v in frozen.items()}
@@ -123,7 +126,10 @@ def main() -> None:
     def map_loss(out):
         return mapping_loss(out, rgb, depth, cfg.mapping)
 
-    map_opt = torch.optim.Adam([p for p in params.values() if p.numel()], lr=1e-3, fused=device.type == "cuda")
+    m = cfg.mapping
+    lrs = {"means": m.lr_means, "log_radii": m.lr_log_radii, "opacity_logits": m.lr_opacity, "colors": m.lr_colors,
+           "features": m.lr_features}
+    map_opt = adam([{"params": [p], "lr": lrs[n]} for n, p in params.items() if p.numel()], 1e-15, device)
     rows.append(("mapping", time_phases(map_render, map_loss, map_opt)))
     if args.profile and device.type == "cuda":
         profile("tracking", track_render, track_loss, track_opt)

@@ -152,7 +152,7 @@ def main() -> None:
         averages = prof.key_averages()
         busy = sum(e.self_device_time_total for e in averages) / 1e6
         print(f"kernels' GPU time in all: {busy:.2f} s of the run's {wall:.2f} s\n")
-        print(averages.table(sort_by="cuda_time_total", row_limit=30, max_name_column_width=70))
+        print(averages.table(sort_by="cuda_time_total", row_limit=40, max_name_column_width=110))
 
 
 if __name__ == "__main__":

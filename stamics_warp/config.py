@@ -313,7 +313,7 @@ class RenderConfig:
     staged: bool | None = None
     cuda_graphs: bool = True
     cpu_threads: int | None = None
-    direct_lanes: int = 4
+    direct_lanes: int = 8
 
     def __post_init__(self):
         self.settings()  # RenderSettings checks the values

@@ -15,7 +15,7 @@ A captured step replays the same launches on the same memory, so it must
   already calibrated (its first render counts on the host);
 - not synchronise with the host (no ``.item()``, ``.tolist()``, ``bool(tensor)``: the loops read
   their results every few iterations, outside the step), and use a capturable optimiser
-  (``torch.optim.Adam(..., capturable=True)``).
+  (``stamics_warp.optim.adam``: its step counts on the device).
 The first call runs eagerly (it allocates the buffers, Adam's state and the budget's capacity)
 and is told so (``step(first=True)``: the place for host-side work such as input checks), the
 second captures and replays, later ones replay. On the CPU, or with ``enabled=False``, every

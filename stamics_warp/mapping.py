@@ -23,6 +23,7 @@ from stamics_warp.gaussians import PARAM_NAMES, GaussianMap, fill_slots
 from stamics_warp.graphs import StepGraph, can_replay, clear_optimiser_state
 from stamics_warp.keyframes import Keyframe, backproject
 from stamics_warp.losses import fused_mapping_l1, fused_semantic_l1, fused_ssim
+from stamics_warp.optim import adam
 from stamics_warp.render import IntersectionBudget, RenderOutput, RenderSettings, render, render_map, run_with_budget
 from stamics_warp.semantics.codes import InstanceCodes
 from stamics_warp.semantics.map_semantics import block_pixels
@@ -288,16 +289,15 @@ class _MapOptimiser:
         params = self.params
         lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
                "colors": cfg.lr_colors, "features": cfg.lr_features}
-        cuda = gmap.means.is_cuda
+        device = gmap.means.device
         trained = ["features"] if features_only else PARAM_NAMES
         # the semantic term on a pass of its own at every s-th pixel (SemanticLoss.stride): its own
         # optimiser over the channels, its own render buffers
         strided = semantics is not None and semantics.stride > 1 and not in_order and not features_only
         if strided:
             trained = [n for n in trained if n != "features"]
-        opt = torch.optim.Adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()],
-                               eps=1e-15, fused=cuda, capturable=cuda)
-        feature_opt = (torch.optim.Adam([params["features"]], lr=lrs["features"], eps=1e-15, fused=cuda, capturable=cuda)
+        opt = adam([{"params": [params[n]], "lr": lrs[n]} for n in trained if params[n].numel()], 1e-15, device)
+        feature_opt = (adam([{"params": [params["features"]], "lr": lrs["features"]}], 1e-15, device)
                        if strided and params["features"].numel() else None)
         self.optimisers = [o for o in (opt, feature_opt) if o is not None]
         # The iteration's frame: buffers refilled in place when the drawn keyframe changes, so that
@@ -305,7 +305,6 @@ class _MapOptimiser:
         self.frame_rgb = torch.empty_like(frames[-1].rgb)  # [H, W, 3]
         self.frame_depth = torch.empty_like(frames[-1].depth)  # [H, W]
         self.frame_w2c = torch.empty_like(frames[-1].w2c)  # [4, 4]
-        device = gmap.means.device
         self.last_loss = torch.full((), float("nan"), device=device)
         unchecked = dataclasses.replace(settings, check_inputs=False)
         frame_rgb, frame_depth, frame_w2c, last_loss = self.frame_rgb, self.frame_depth, self.frame_w2c, self.last_loss

@@ -73,8 +73,8 @@ class RenderSettings:
         direct_lanes: in the backward to the Gaussians (mapping) on CUDA, a Gaussian that at most
             this many of a warp's 32 lanes (pixels) use is added by those lanes themselves rather
             than by the warp's reduce-scatter (kernels/rasterize.py). 0 to 32. On room0's
-            first-frame map (H200) the raster backward took 1.353 ms at 0, 1.339 at 1, 1.319 at 2
-            and 1.244 at 4 (docs/benchmarks.md; more not yet timed). No effect on the CPU.
+            first-frame map (H200) the raster backward took 1.353 ms at 0, 1.245 at 4, 1.150 at 8,
+            1.540 at 16 and 2.361 at 32 (docs/benchmarks.md). No effect on the CPU.
     """
 
     near: float = 0.01
@@ -88,7 +88,7 @@ class RenderSettings:
     cuda_graphs: bool = True
     feature_geometry_grad: bool = True
     cpu_threads: int | None = None
-    direct_lanes: int = 4
+    direct_lanes: int = 8
 
     def __post_init__(self):
         if not (isinstance(self.direct_lanes, int) and 0 <= self.direct_lanes <= 32):

@@ -26,6 +26,7 @@ from stamics_warp.exposure import expose, identity_exposure
 from stamics_warp.gaussians import PARAM_NAMES, GaussianMap, fill_slots
 from stamics_warp.graphs import StepGraph, can_replay, clear_optimiser_state
 from stamics_warp.losses import fused_tracking_loss, semantic_l1
+from stamics_warp.optim import adam
 from stamics_warp.render import IntersectionBudget, RenderSettings, render_map, run_with_budget
 
 
@@ -288,8 +289,7 @@ class _PoseOptimiser:
         groups = [{"params": [q], "lr": cfg.lr_rotation}, {"params": [t], "lr": cfg.lr_translation}]
         if cfg.exposure:
             groups.append({"params": [e], "lr": cfg.lr_exposure})
-        # fused: one launch per step instead of a dozen; capturable: its step count on the device
-        self.opt = opt = torch.optim.Adam(groups, eps=1e-15, fused=q.is_cuda, capturable=q.is_cuda)
+        self.opt = opt = adam(groups, 1e-15, q.device)  # capturable on CUDA: its step counts on the device
         # The losses and poses stay on the device and are read every ``check_every`` iterations:
         # a read per iteration waited for the GPU each time. Each iteration after the first is the
         # replay of a CUDA graph on CUDA (StepGraph): it records its loss and pose at the position

@@ -435,7 +435,7 @@ def test_cuda_staged_matches_per_pixel(channels, n):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="no CUDA device")
-@pytest.mark.parametrize("direct_lanes", [4, 0, 32])
+@pytest.mark.parametrize("direct_lanes", [8, 0, 32])
 @pytest.mark.parametrize("seed, channels", [(0, 2), (1, 2), (0, 0), (1, 0)])
 def test_cuda_gradients_match_reference(seed, channels, direct_lanes):
     """CUDA's backward against the float64 reference: with 2 feature channels (a width-16
