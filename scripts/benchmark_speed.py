@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from stamics_warp.atomic import write_text  # noqa: E402
+from stamics_warp.cli import add_run_arguments  # noqa: E402
 
 COLUMNS = [("ate_rmse_cm", "ATE RMSE cm", 3), ("psnr_db", "PSNR dB", 2), ("splatam_psnr_db", "PSNR dB (SplaTAM's frames)", 2),
            ("depth_l1_cm", "depth L1 cm", 2), ("semantic_agreement", "agreement with S_updated", 3),
@@ -63,15 +64,10 @@ def table(rows: list[tuple[str, dict]]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cfg", default="default", help="config file or bare name in configs/")
-    ap.add_argument("--data", default=None, help="sequence folder (overrides data.root)")
-    ap.add_argument("--device", default=None, help="cpu, cuda or auto")
-    ap.add_argument("--frames", type=int, default=None, help="process at most this many frames")
+    add_run_arguments(ap)  # --set: for every run
     ap.add_argument("--variant", action="append", default=[], metavar="'KEY=VALUE ...'",
                     help="one run's overrides, space-separated (repeatable)")
     ap.add_argument("--no-baseline", action="store_true", help="do not run the config as it is first")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override for every run (repeatable)")
     ap.add_argument("--out", type=Path, default=Path("outputs/speed"))
     args = ap.parse_args()
     variants = ([] if args.no_baseline else [""]) + args.variant

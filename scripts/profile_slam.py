@@ -26,6 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stamics_warp.cli import add_run_arguments, run_overrides  # noqa: E402
+
 # the phases: functions slam.py calls by these names, and the front end's MapSemantics methods
 SLAM_PHASES = ("frame_tensors", "track_frame", "check_step", "render_map", "densify", "keyframe_overlaps", "map_frames",
                "prune", "map_budget", "map_is_finite", "save_checkpoint", "release_cached", "memory_peaks", "warm_up")
@@ -87,13 +89,8 @@ def table(phases: dict[str, Phase], frames: int) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cfg", default="default", help="config file or bare name in configs/")
-    ap.add_argument("--data", default=None, help="sequence folder (overrides data.root)")
-    ap.add_argument("--device", default=None, help="cpu, cuda or auto")
-    ap.add_argument("--frames", type=int, default=None, help="process at most this many frames")
+    add_run_arguments(ap)
     ap.add_argument("--kernels", action="store_true", help="also list the GPU kernels by total time (CUDA only)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override (repeatable)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
     args = ap.parse_args()
 
@@ -104,9 +101,8 @@ def main() -> None:
     from stamics_warp.graphs import StepGraph
     from stamics_warp.semantics.map_semantics import MapSemantics
 
-    overrides = [*args.overrides, *([f"device={args.device}"] if args.device else [])]
     try:
-        cfg = load_config(args.cfg, overrides)
+        cfg = load_config(args.cfg, run_overrides(args))
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

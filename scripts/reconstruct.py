@@ -19,16 +19,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stamics_warp.cli import add_run_arguments, run_overrides  # noqa: E402
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cfg", default="default", help="config file or bare name in configs/ (default: default)")
-    ap.add_argument("--data", default=None, help="sequence folder (overrides data.root)")
+    add_run_arguments(ap)
     ap.add_argument("--out", default=None, help="output folder (default: outputs/<config name>)")
-    ap.add_argument("--device", default=None, help="cpu, cuda or auto (overrides device)")
-    ap.add_argument("--frames", type=int, default=None, help="process at most this many frames")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key, e.g. --set tracking.iters=20 (repeatable)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace the run in OUT (removes only the files a run writes; other files are refused)")
@@ -41,8 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = None
     try:
-        overrides = list(args.overrides) + ([f"device={args.device}"] if args.device else [])
-        cfg = load_config(args.cfg, overrides)
+        cfg = load_config(args.cfg, run_overrides(args))
         out = Path(args.out) if args.out else Path("outputs") / cfg.name
         with sigterm_as_interrupt():
             result = run_slam(cfg, out, data_root=args.data, max_frames=args.frames, resume=args.resume,
