@@ -38,7 +38,7 @@ def main() -> None:
     from stamics_warp.camera import pose_matrix
     from stamics_warp.config import load_config
     from stamics_warp.keyframes import Keyframe
-    from stamics_warp.mapping import contributions, initial_map, map_frames, mapping_loss
+    from stamics_warp.mapping import contributions, initial_map, learning_rates, map_frames, mapping_loss
     from stamics_warp.optim import adam
     from stamics_warp.render import IntersectionBudget, render
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
@@ -126,9 +126,7 @@ def main() -> None:
     def map_loss(out):
         return mapping_loss(out, rgb, depth, cfg.mapping)
 
-    m = cfg.mapping
-    lrs = {"means": m.lr_means, "log_radii": m.lr_log_radii, "opacity_logits": m.lr_opacity, "colors": m.lr_colors,
-           "features": m.lr_features}
+    lrs = learning_rates(cfg.mapping)
     map_opt = adam([{"params": [p], "lr": lrs[n]} for n, p in params.items() if p.numel()], 1e-15, device)
     rows.append(("mapping", time_phases(map_render, map_loss, map_opt)))
     if args.profile and device.type == "cuda":

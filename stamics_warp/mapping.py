@@ -98,6 +98,12 @@ def densify(
     return gmap.concat(new), len(new)
 
 
+def learning_rates(cfg: MappingConfig) -> dict[str, float]:
+    """Mapping's Adam learning rate for each of the map's parameters (PARAM_NAMES)."""
+    return {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
+            "colors": cfg.lr_colors, "features": cfg.lr_features}
+
+
 def mapping_loss(out, rgb: torch.Tensor, depth: torch.Tensor, cfg: MappingConfig) -> torch.Tensor:
     """w_d mean_v |D / s - D_obs| + w_c ((1 - l) mean |C - C_obs| + l (1 - SSIM(C, C_obs)))
     + w_s mean_v (1 - S), with s = max(S, 1e-3), mean_v over pixels with observed depth, l the
@@ -287,8 +293,7 @@ class _MapOptimiser:
             self.params[name] = torch.empty((self.slots, *src.shape[1:]), dtype=src.dtype,
                                             device=src.device).requires_grad_(True)
         params = self.params
-        lrs = {"means": cfg.lr_means, "log_radii": cfg.lr_log_radii, "opacity_logits": cfg.lr_opacity,
-               "colors": cfg.lr_colors, "features": cfg.lr_features}
+        lrs = learning_rates(cfg)
         device = gmap.means.device
         trained = ["features"] if features_only else PARAM_NAMES
         # the semantic term on a pass of its own at every s-th pixel (SemanticLoss.stride): its own
