@@ -45,6 +45,16 @@ from stamics_warp.kernels.precision import float_types, kernel_module
 from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pose_sum_vector
 
 
+# Resident blocks (one 16x16 tile, 256 threads) per SM the CUDA compiler is held to in the
+# colour-only staged kernels (``launch_bounds``; 0: the compiler's choice). The raster kernels are
+# latency-bound at low occupancy (Nsight Compute, docs/benchmarks.md), so more resident warps pay
+# even at a few bytes of spills. The backward with the bound at three took 80 registers where the
+# one-scale build would take 89 (two blocks).
+FORWARD_BLOCKS_PER_SM = 0
+BACKWARD_BLOCKS_PER_SM = 3
+POSE_BACKWARD_BLOCKS_PER_SM = 0
+
+
 @wp.func
 def tile_pixel(tid: int, tile: int, tiles_x: int, tile_size: int):
     """Pixel (x, y) of thread ``tid``: threads run tile by tile. Inside a tile whose edge is a
@@ -863,10 +873,11 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
                                                                                            rasterize_backward)
     pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
     # the pose backward in a module of its own in either precision: built on first use only (tracking)
-    # The colour-only backward held to three 256-thread blocks per SM (at most 85 registers): the
-    # one-scale build took 89 and two blocks without it, 76 with it (80 with the direct adds), no
-    # spills (ptxas, sm_90)
-    bounds = {"launch_bounds": (tile_size * tile_size, 3)} if staged and num_channels <= 3 else {}
-    return (vecF, wp.kernel(forward, module=module),
-            wp.kernel(backward, module=module, enable_backward=False, **bounds),
-            functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False))
+    def bounds(blocks: int) -> dict:
+        colour_only_cuda = staged and num_channels <= 3 and blocks > 0
+        return {"launch_bounds": (tile_size * tile_size, blocks)} if colour_only_cuda else {}
+
+    return (vecF, wp.kernel(forward, module=module, **bounds(FORWARD_BLOCKS_PER_SM)),
+            wp.kernel(backward, module=module, enable_backward=False, **bounds(BACKWARD_BLOCKS_PER_SM)),
+            functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False,
+                              **bounds(POSE_BACKWARD_BLOCKS_PER_SM)))

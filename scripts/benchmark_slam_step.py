@@ -7,7 +7,8 @@ Prints milliseconds per phase (render forward, loss, backward, optimiser step), 
 on the GPU, averaged over --iters iterations after a warm-up; the time per iteration of an
 unsynchronised loop, with renders sized exactly (a host sync each) and by an IntersectionBudget
 (no sync, as in the SLAM loop); and the time per iteration of the tracker and mapper themselves
-(tracking.track_frame from a perturbed pose, mapping.map_frames on the frame); and the time per
+(tracking.track_frame from a perturbed pose, mapping.map_frames on the frame; on CUDA also with
+the graphs kept from a previous call, as the SLAM loop runs every frame after the first); and the time per
 view of the Gaussian budget's scoring (mapping.contributions over --iters views). --profile adds
 the GPU kernels that take the time (torch.profiler, Warp's kernels included).
 """
@@ -38,11 +39,12 @@ def main() -> None:
     from stamics_warp.camera import pose_matrix
     from stamics_warp.config import load_config
     from stamics_warp.keyframes import Keyframe
-    from stamics_warp.mapping import contributions, initial_map, learning_rates, map_frames, mapping_loss
+    from stamics_warp.mapping import MappingGraphs, contributions, initial_map, learning_rates, map_frames, mapping_loss
     from stamics_warp.optim import adam
     from stamics_warp.render import IntersectionBudget, render
     from stamics_warp.slam import choose_device, frame_tensors, open_sequence
-    from stamics_warp.tracking import quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask, tracking_weights
+    from stamics_warp.tracking import (TrackingGraphs, quat_trans_from_w2c, track_frame, tracking_loss, tracking_mask,
+                                       tracking_weights)
 
     cfg = load_config(args.cfg, [f"device={args.device}", *args.set])
     device = choose_device(cfg.device)
@@ -148,6 +150,19 @@ def main() -> None:
     map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0))
     sync()
     rows[1][1]["module"] = (time.perf_counter() - t0) / cfg.mapping.iters
+    kept = device.type == "cuda" and settings.cuda_graphs
+    if kept:  # the SLAM loop's later frames: every iteration a replay of the graphs kept from the last call
+        tracking_graphs, mapping_graphs = TrackingGraphs(), MappingGraphs()
+        track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings, graphs=tracking_graphs)  # builds, captures
+        sync(); t0 = time.perf_counter()
+        res = track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings, graphs=tracking_graphs)
+        sync()
+        rows[0][1]["kept"] = (time.perf_counter() - t0) / res.iterations
+        map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), graphs=mapping_graphs)
+        sync(); t0 = time.perf_counter()
+        map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), graphs=mapping_graphs)
+        sync()
+        rows[1][1]["kept"] = (time.perf_counter() - t0) / cfg.mapping.iters
     views = [eye] * args.iters
     contributions(gmap, views[:2], K, settings)  # warm-up
     sync(); t0 = time.perf_counter()
@@ -156,12 +171,13 @@ def main() -> None:
     scoring = (time.perf_counter() - t0) / len(views)
     print(f"\n{name}, {ds.name} {K.width}x{K.height}, {len(gmap):,} Gaussians, {settings.tile_for(str(device))}px tiles\n")
     print("| iteration | render fwd ms | loss ms | backward ms | optimiser ms | sum of phases ms | loop ms, exact sizes "
-          "| loop ms, budget | track_frame / map_frames ms |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| loop ms, budget | track_frame / map_frames ms |" + (" the same, kept graphs ms |" if kept else ""))
+    print("|---|---|---|---|---|---|---|---|---|" + ("---|" if kept else ""))
     for label, t in rows:
         phases = [t[k] for k in ("render", "loss", "backward", "step")]
         print(f"| {label} | " + " | ".join(f"{1e3 * v:.2f}" for v in phases) + f" | {1e3 * sum(phases):.2f} | "
-              f"{1e3 * t['loop']:.2f} | {1e3 * t['loop_budget']:.2f} | {1e3 * t['module']:.2f} |")
+              f"{1e3 * t['loop']:.2f} | {1e3 * t['loop_budget']:.2f} | {1e3 * t['module']:.2f} |"
+              + (f" {1e3 * t['kept']:.2f} |" if kept else ""))
     print(f"\nthe Gaussian budget's scoring (mapping.contributions): {1e3 * scoring:.2f} ms a view ({len(views)} views)")
 
 
