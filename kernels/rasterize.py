@@ -48,10 +48,11 @@ from stamics_warp.kernels.projection import POSE_SUMS, make_footprint_funcs, pos
 # Resident blocks (one 16x16 tile, 256 threads) per SM the CUDA compiler is held to in the
 # colour-only staged kernels (``launch_bounds``; 0: the compiler's choice). The raster kernels are
 # latency-bound at low occupancy (Nsight Compute, docs/benchmarks.md), so more resident warps pay
-# even at a few bytes of spills. The backward with the bound at three took 80 registers where the
-# one-scale build would take 89 (two blocks).
+# even at a few bytes of spills: the backward at four blocks (64 registers, 44 bytes of spill
+# stores) took 1.03 ms a mapping call where three (80 registers) took 1.20 (H200); unbounded, the
+# compiler took 89 (two blocks).
 FORWARD_BLOCKS_PER_SM = 0
-BACKWARD_BLOCKS_PER_SM = 3
+BACKWARD_BLOCKS_PER_SM = 4
 POSE_BACKWARD_BLOCKS_PER_SM = 0
 
 
