@@ -873,11 +873,11 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     forward, backward = (rasterize_forward_staged, rasterize_backward_staged) if staged else (rasterize_forward,
                                                                                            rasterize_backward)
     pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
-    # the pose backward in a module of its own in either precision: built on first use only (tracking)
-    def bounds(blocks: int) -> dict:
+    def bounds(blocks: int) -> dict:  # FORWARD_BLOCKS_PER_SM and its two siblings
         colour_only_cuda = staged and num_channels <= 3 and blocks > 0
         return {"launch_bounds": (tile_size * tile_size, blocks)} if colour_only_cuda else {}
 
+    # the pose backward in a module of its own in either precision: built on first use only (tracking)
     return (vecF, wp.kernel(forward, module=module, **bounds(FORWARD_BLOCKS_PER_SM)),
             wp.kernel(backward, module=module, enable_backward=False, **bounds(BACKWARD_BLOCKS_PER_SM)),
             functools.partial(wp.kernel, pose_backward, module="unique", enable_backward=False,
