@@ -58,6 +58,13 @@ def main() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
+    def timed(fn):
+        """(fn(), its wall seconds), the device synchronised before and after."""
+        sync(); t0 = time.perf_counter()
+        out = fn()
+        sync()
+        return out, time.perf_counter() - t0
+
     def time_phases(render_fn, loss_fn, opt) -> dict[str, float]:
         """Mean seconds per phase over args.iters iterations, after 3 warm-up ones."""
         times = {"render": 0.0, "loss": 0.0, "backward": 0.0, "step": 0.0}
@@ -138,37 +145,32 @@ def main() -> None:
     # the tracker and the mapper as the SLAM loop calls them
     tracker_cfg = dataclasses.replace(cfg.tracking, early_stop_patience=0)  # a fixed count, to time it
     init = pose_matrix(torch.tensor([1.0, 0.002, -0.001, 0.001], device=device), torch.tensor([0.01, -0.005, 0.005], device=device))
-    track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings)  # warm-up
-    sync(); t0 = time.perf_counter()
-    res = track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings)
-    sync()
-    rows[0][1]["module"] = (time.perf_counter() - t0) / res.iterations
     frame = [Keyframe(0, eye, rgb, depth)]
     copy = gmap.select(torch.ones(len(gmap), dtype=torch.bool, device=device))
-    map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), iters=3)  # warm-up
-    sync(); t0 = time.perf_counter()
-    map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0))
-    sync()
-    rows[1][1]["module"] = (time.perf_counter() - t0) / cfg.mapping.iters
+
+    def track(graphs=None):
+        return track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings, graphs=graphs)
+
+    def map_copy(graphs=None, iters=None):
+        return map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), iters=iters,
+                          graphs=graphs)
+
+    track()  # warm-up
+    res, seconds = timed(track)
+    rows[0][1]["module"] = seconds / res.iterations
+    map_copy(iters=3)  # warm-up
+    rows[1][1]["module"] = timed(map_copy)[1] / cfg.mapping.iters
     kept = device.type == "cuda" and settings.cuda_graphs
     if kept:  # the SLAM loop's later frames: every iteration a replay of the graphs kept from the last call
         tracking_graphs, mapping_graphs = TrackingGraphs(), MappingGraphs()
-        track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings, graphs=tracking_graphs)  # builds, captures
-        sync(); t0 = time.perf_counter()
-        res = track_frame(gmap, rgb, depth, K, init, tracker_cfg, settings, graphs=tracking_graphs)
-        sync()
-        rows[0][1]["kept"] = (time.perf_counter() - t0) / res.iterations
-        map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), graphs=mapping_graphs)
-        sync(); t0 = time.perf_counter()
-        map_frames(copy, frame, K, cfg.mapping, settings, torch.Generator().manual_seed(0), graphs=mapping_graphs)
-        sync()
-        rows[1][1]["kept"] = (time.perf_counter() - t0) / cfg.mapping.iters
+        track(tracking_graphs)  # builds, captures
+        res, seconds = timed(lambda: track(tracking_graphs))
+        rows[0][1]["kept"] = seconds / res.iterations
+        map_copy(mapping_graphs)
+        rows[1][1]["kept"] = timed(lambda: map_copy(mapping_graphs))[1] / cfg.mapping.iters
     views = [eye] * args.iters
     contributions(gmap, views[:2], K, settings)  # warm-up
-    sync(); t0 = time.perf_counter()
-    contributions(gmap, views, K, settings)
-    sync()
-    scoring = (time.perf_counter() - t0) / len(views)
+    scoring = timed(lambda: contributions(gmap, views, K, settings))[1] / len(views)
     print(f"\n{name}, {ds.name} {K.width}x{K.height}, {len(gmap):,} Gaussians, {settings.tile_for(str(device))}px tiles\n")
     print("| iteration | render fwd ms | loss ms | backward ms | optimiser ms | sum of phases ms | loop ms, exact sizes "
           "| loop ms, budget | track_frame / map_frames ms |" + (" the same, kept graphs ms |" if kept else ""))
