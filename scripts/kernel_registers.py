@@ -5,7 +5,9 @@ No GPU needed: Warp's NVRTC compiles each kernel to a cubin for ``--arch`` (90: 
 the register count is read from the cubin's attributes (EIATTR_REGCOUNT). A CUDA block of the
 raster kernels is one 16x16 tile, 256 threads; an SM holds 64K registers, so a kernel of
 R registers fits floor(65536 / (256 * R')) blocks per SM (R' rounded up to a multiple of 8),
-at most 8 (2048 threads). Fewer resident blocks hide less memory latency.
+at most 8 (2048 threads). Fewer resident blocks hide less memory latency. The local-memory
+column is each thread's stack frame: register spills (what a launch bound that asks for more
+blocks than the registers allow costs) and arrays the compiler could not keep in registers.
 
     python scripts/kernel_registers.py                       # 3 and 3 + 16 channels, CUDA's staged form
     python scripts/kernel_registers.py --channels 3 11 19 --forms staged per-pixel
@@ -26,11 +28,13 @@ REGISTERS_PER_SM = 65536
 THREADS_PER_SM = 2048
 BLOCK_THREADS = 256  # one 16x16 tile
 _EIATTR_REGCOUNT = 0x2F
+_EIATTR_FRAME_SIZE = 0x11
 _EIFMT_SVAL = 0x04
 
 
-def cubin_registers(cubin: bytes) -> dict[str, int]:
-    """Registers per thread of every function in a CUDA cubin (an ELF64 file): {symbol: count}.
+def cubin_resources(cubin: bytes) -> dict[str, dict[str, int]]:
+    """Registers and stack-frame bytes per thread of every function in a CUDA cubin (an ELF64
+    file): {symbol: {"registers": count, "frame bytes": bytes}}.
 
     Raises ValueError when ``cubin`` is not a 64-bit little-endian ELF file."""
     if cubin[:4] != b"\x7fELF" or cubin[4] != 2 or cubin[5] != 1:
@@ -48,22 +52,23 @@ def cubin_registers(cubin: bytes) -> dict[str, int]:
     symtab = next(i for i, n in enumerate(names) if n == ".symtab")
     sym_off, sym_size, sym_strtab = sections[symtab][4], sections[symtab][5], sections[symtab][6]
     symbols = [string(sym_strtab, struct.unpack_from("<I", cubin, sym_off + 24 * i)[0]) for i in range(sym_size // 24)]
-    counts = {}
+    attrs = {_EIATTR_REGCOUNT: "registers", _EIATTR_FRAME_SIZE: "frame bytes"}
+    resources: dict[str, dict[str, int]] = {}
     for sec, name in zip(sections, names):
-        if name != ".nv.info":  # the global attribute section holds every function's REGCOUNT
+        if name != ".nv.info":  # the global attribute section: every function's REGCOUNT and FRAME_SIZE
             continue
         data = cubin[sec[4]: sec[4] + sec[5]]
         i = 0
         while i + 4 <= len(data):
             fmt, attr, size = data[i], data[i + 1], struct.unpack_from("<H", data, i + 2)[0]
             if fmt == _EIFMT_SVAL:
-                if attr == _EIATTR_REGCOUNT:
-                    sym, regs = struct.unpack_from("<II", data, i + 4)
-                    counts[symbols[sym]] = regs
+                if attr in attrs:
+                    sym, value = struct.unpack_from("<II", data, i + 4)
+                    resources.setdefault(symbols[sym], {"registers": 0, "frame bytes": 0})[attrs[attr]] = value
                 i += 4 + size
             else:  # the value fits in the 4-byte header
                 i += 4
-    return counts
+    return resources
 
 
 def blocks_per_sm(registers: int, threads: int = BLOCK_THREADS) -> int:
@@ -72,17 +77,18 @@ def blocks_per_sm(registers: int, threads: int = BLOCK_THREADS) -> int:
     return min(REGISTERS_PER_SM // (per_thread * threads), THREADS_PER_SM // threads)
 
 
-def kernel_registers(kernel, arch: int) -> int:
-    """Registers per thread of a Warp kernel's entry point compiled for sm_``arch``."""
+def kernel_resources(kernel, arch: int) -> dict[str, int]:
+    """Registers and stack-frame bytes per thread of a Warp kernel's entry point compiled for
+    sm_``arch``: {"registers": count, "frame bytes": bytes}."""
     with tempfile.TemporaryDirectory() as tmp:
         wp.compile_aot_module(kernel.module, arch=arch, module_dir=tmp, use_ptx=False)
         cubins = list(Path(tmp).glob(f"*.sm{arch}.cubin"))
         if len(cubins) != 1:
             raise RuntimeError(f"expected one cubin for {kernel.key}, found {[p.name for p in cubins]}")
-        counts = cubin_registers(cubins[0].read_bytes())
-    entry = [regs for name, regs in counts.items() if name.endswith("_cuda_kernel_forward")]
+        resources = cubin_resources(cubins[0].read_bytes())
+    entry = [r for name, r in resources.items() if name.endswith("_cuda_kernel_forward")]
     if len(entry) != 1:
-        raise RuntimeError(f"expected one kernel entry in {kernel.key}'s cubin, found {sorted(counts)}")
+        raise RuntimeError(f"expected one kernel entry in {kernel.key}'s cubin, found {sorted(resources)}")
     return entry[0]
 
 
@@ -95,7 +101,7 @@ def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
             staged = form == "staged"
             _, forward, _ = make_rasterize_kernels(c, 16, staged)
             out.append({"kernel": "forward", "values": c, "form": form, "features move geometry": "", "one scale": "",
-                        "registers": kernel_registers(forward, arch)})
+                        **kernel_resources(forward, arch)})
             for feature_geometry in ([True, False] if c > 3 else [True]):
                 for one_scale in (True, False):
                     _, _, backward = make_rasterize_kernels(c, 16, staged, feature_geometry=feature_geometry,
@@ -103,9 +109,9 @@ def rows(channels: list[int], forms: list[str], arch: int) -> list[dict]:
                     out.append({"kernel": "backward", "values": c, "form": form,
                                 "features move geometry": ("yes" if feature_geometry else "no") if c > 3 else "",
                                 "one scale": "yes" if one_scale else "no (dilation)",
-                                "registers": kernel_registers(backward, arch)})
+                                **kernel_resources(backward, arch)})
             out.append({"kernel": "pose backward", "values": c, "form": form, "features move geometry": "",
-                        "one scale": "", "registers": kernel_registers(make_pose_backward_kernel(c, 16, staged), arch)})
+                        "one scale": "", **kernel_resources(make_pose_backward_kernel(c, 16, staged), arch)})
     for r in out:
         r["blocks of 256 / SM"] = blocks_per_sm(r["registers"])
     return out

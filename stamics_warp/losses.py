@@ -26,7 +26,7 @@ import warp as wp
 from stamics_warp.eval.image import SSIM_K1, SSIM_K2, gaussian_window
 from stamics_warp.kernels.losses import (mapping_l1_backward, mapping_l1_forward, semantic_l1_backward, semantic_l1_forward,
                                          tracking_l1_backward, tracking_l1_forward)
-from stamics_warp.kernels.ssim import ssim_backward_columns, ssim_backward_rows, ssim_map_and_partials, ssim_rows
+from stamics_warp.kernels.ssim import make_ssim_kernels
 from stamics_warp.render import warp_device
 
 
@@ -46,15 +46,16 @@ class _FusedSSIM(torch.autograd.Function):
         rows = torch.empty(5, h, wo, c, device=img.device)
         ssim_map = torch.empty(ho, wo, c, device=img.device)
         partials = torch.empty(3, ho, wo, c, device=img.device)
+        kernels = make_ssim_kernels(window)
         with wp.ScopedDevice(device):
             wg = wp.from_torch(g)
-            wp.launch(ssim_rows, dim=(h, wo, c), inputs=[wp.from_torch(x), wp.from_torch(y), wg, int(clamp), max_val],
+            wp.launch(kernels.rows, dim=(h, wo, c), inputs=[wp.from_torch(x), wp.from_torch(y), wg, int(clamp), max_val],
                       outputs=[wp.from_torch(rows)])
-            wp.launch(ssim_map_and_partials, dim=(ho, wo, c),
+            wp.launch(kernels.map_and_partials, dim=(ho, wo, c),
                       inputs=[wp.from_torch(rows), wg, (SSIM_K1 * max_val) ** 2, (SSIM_K2 * max_val) ** 2],
                       outputs=[wp.from_torch(ssim_map), wp.from_torch(partials)])
         ctx.save_for_backward(x, y, g, partials)
-        ctx.clamp, ctx.max_val = clamp, max_val
+        ctx.clamp, ctx.max_val, ctx.kernels = clamp, max_val, kernels
         return ssim_map.mean()
 
     @staticmethod
@@ -67,11 +68,11 @@ class _FusedSSIM(torch.autograd.Function):
         grad = torch.empty_like(x)
         with wp.ScopedDevice(device):
             wg = wp.from_torch(g)
-            wp.launch(ssim_backward_columns, dim=(h, wo, c), inputs=[wp.from_torch(partials), wg],
+            wp.launch(ctx.kernels.backward_columns, dim=(h, wo, c), inputs=[wp.from_torch(partials), wg],
                       outputs=[wp.from_torch(cols)])
             # d SSIM / d s = 1 / (number of outputs); grad_out stays on the device (no host read)
             go = grad_out.detach().reshape(1).to(torch.float32).contiguous()
-            wp.launch(ssim_backward_rows, dim=(h, w, c),
+            wp.launch(ctx.kernels.backward_rows, dim=(h, w, c),
                       inputs=[wp.from_torch(cols), wp.from_torch(x), wp.from_torch(y), wg, 1.0 / (ho * wo * c),
                               wp.from_torch(go), int(ctx.clamp), ctx.max_val],
                       outputs=[wp.from_torch(grad)])

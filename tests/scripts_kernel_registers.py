@@ -7,6 +7,7 @@ _spec = importlib.util.spec_from_file_location("kernel_registers",
 _mod = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_mod)
 blocks_per_sm = _mod.blocks_per_sm
-cubin_registers = _mod.cubin_registers
+cubin_resources = _mod.cubin_resources
+kernel_resources = _mod.kernel_resources
 rows = _mod.rows
 main = _mod.main

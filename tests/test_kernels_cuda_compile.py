@@ -35,9 +35,17 @@ def nvrtc(tmp_path_factory) -> None:
         pytest.skip(f"this Warp build cannot compile CUDA code: {exc}")
 
 
-@pytest.mark.parametrize("module", [binning, projection, losses, ssim, elementwise], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [binning, projection, losses, elementwise], ids=lambda m: m.__name__)
 def test_kernel_module_compiles_for_cuda(module, nvrtc, tmp_path):
     assert len(_compile_to_ptx(module, tmp_path)) == 1
+
+
+@pytest.mark.parametrize("window", [5, 11])
+def test_ssim_kernels_compile_for_cuda(window, nvrtc, tmp_path):
+    """The four SSIM passes of one window size: one module, the tap loops unrolled."""
+    kernels = ssim.make_ssim_kernels(window)
+    assert len({k.module.name for k in kernels}) == 1
+    assert len(_compile_to_ptx(kernels.rows.module, tmp_path)) == 1
 
 
 @pytest.mark.parametrize("staged", [True, False], ids=["staged", "per-pixel"])
@@ -84,10 +92,10 @@ def test_blocks_per_sm_follows_the_register_file():
 
 
 def test_cubin_reader_rejects_other_files():
-    from scripts_kernel_registers import cubin_registers
+    from scripts_kernel_registers import cubin_resources
 
     with pytest.raises(ValueError, match="ELF"):
-        cubin_registers(b"not a cubin at all, just some bytes")
+        cubin_resources(b"not a cubin at all, just some bytes")
 
 
 def test_colour_geometry_backward_keeps_two_blocks_per_sm(nvrtc, capsys):
@@ -101,3 +109,46 @@ def test_colour_geometry_backward_keeps_two_blocks_per_sm(nvrtc, capsys):
     assert all(0 < r["registers"] <= 255 for r in table.values())
     assert main(["--channels", "3", "--arch", str(CUDA_ARCH)]) == 0
     assert "| backward | 3 | staged |" in capsys.readouterr().out
+
+
+def test_launch_bounds_hold_the_colour_only_kernels(nvrtc):
+    """Each colour-only staged kernel with a launch bound (kernels/rasterize.py's *_BLOCKS_PER_SM)
+    compiles to few enough registers for that many resident blocks per SM (the spills it may cost
+    are in the table's frame bytes, reported, not bounded)."""
+    from scripts_kernel_registers import rows
+
+    bounds = {"forward": rasterize.FORWARD_BLOCKS_PER_SM, "backward": rasterize.BACKWARD_BLOCKS_PER_SM,
+              "pose backward": rasterize.POSE_BACKWARD_BLOCKS_PER_SM}
+    table = rows([3], ["staged"], CUDA_ARCH)
+    assert {r["kernel"] for r in table} == set(bounds)
+    for r in table:
+        if bounds[r["kernel"]] > 0:
+            assert r["blocks of 256 / SM"] >= bounds[r["kernel"]], r
+
+
+_VEC64 = wp.types.vector(length=64, dtype=float)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _dynamic_index(index: wp.array(dtype=int), out: wp.array(dtype=float)):
+    tid = wp.tid()
+    v = _VEC64()
+    for i in range(64):
+        v[i] = float(i) * out[i]
+    out[tid] = v[index[tid]]  # a runtime index: the 64 floats live in the thread's stack frame
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _scale(out: wp.array(dtype=float)):
+    tid = wp.tid()
+    out[tid] = 2.0 * out[tid]
+
+
+def test_frame_bytes_count_a_thread_local_array(nvrtc):
+    """The reader's frame bytes: 64 floats indexed at run time need a 256-byte stack frame; a
+    kernel of a few registers needs none."""
+    from scripts_kernel_registers import kernel_resources
+
+    assert kernel_resources(_dynamic_index, CUDA_ARCH)["frame bytes"] == 256
+    local = kernel_resources(_scale, CUDA_ARCH)
+    assert local["frame bytes"] == 0 and 0 < local["registers"] <= 32
