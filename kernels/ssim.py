@@ -80,7 +80,6 @@ def make_ssim_kernels(window: int) -> SSIMKernels:
         rows[3, r, q, c] = syy
         rows[4, r, q, c] = sxy
 
-
     @wp.kernel(module=module)
     def ssim_map_and_partials(
         rows: wp.array4d(dtype=float),  # [5, H, Wo, C]
@@ -115,7 +114,6 @@ def make_ssim_kernels(window: int) -> SSIMKernels:
         partials[1, r, q, c] = -s / D
         partials[2, r, q, c] = 2.0 * A / BD
 
-
     @wp.kernel(module=module)
     def ssim_backward_columns(
         partials: wp.array4d(dtype=float),  # [3, Ho, Wo, C]
@@ -137,7 +135,6 @@ def make_ssim_kernels(window: int) -> SSIMKernels:
         cols[0, r, q, c] = a
         cols[1, r, q, c] = b
         cols[2, r, q, c] = d
-
 
     @wp.kernel(module=module)
     def ssim_backward_rows(
