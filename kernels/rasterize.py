@@ -873,6 +873,7 @@ def _build_rasterize_kernels(num_channels: int, tile_size: int, staged: bool, sc
     forward, backward = (rasterize_forward_staged, rasterize_backward_staged) if staged else (rasterize_forward,
                                                                                            rasterize_backward)
     pose_backward = rasterize_pose_backward_staged if staged else rasterize_pose_backward
+
     def bounds(blocks: int) -> dict:  # FORWARD_BLOCKS_PER_SM and its two siblings
         colour_only_cuda = staged and num_channels <= 3 and blocks > 0
         return {"launch_bounds": (tile_size * tile_size, blocks)} if colour_only_cuda else {}
