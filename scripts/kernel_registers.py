@@ -5,7 +5,7 @@ No GPU needed: Warp's NVRTC compiles each kernel to a cubin for ``--arch`` (90: 
 the register count is read from the cubin's attributes (EIATTR_REGCOUNT). A CUDA block of the
 raster kernels is one 16x16 tile, 256 threads; an SM holds 64K registers, so a kernel of
 R registers fits floor(65536 / (256 * R')) blocks per SM (R' rounded up to a multiple of 8),
-at most 8 (2048 threads). Fewer resident blocks hide less memory latency. The local-memory
+at most 8 (2048 threads). Fewer resident blocks hide less memory latency. The frame-bytes
 column is each thread's stack frame: register spills (what a launch bound that asks for more
 blocks than the registers allow costs) and arrays the compiler could not keep in registers.
 

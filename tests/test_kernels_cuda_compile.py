@@ -150,5 +150,5 @@ def test_frame_bytes_count_a_thread_local_array(nvrtc):
     from scripts_kernel_registers import kernel_resources
 
     assert kernel_resources(_dynamic_index, CUDA_ARCH)["frame bytes"] == 256
-    local = kernel_resources(_scale, CUDA_ARCH)
-    assert local["frame bytes"] == 0 and 0 < local["registers"] <= 32
+    plain = kernel_resources(_scale, CUDA_ARCH)
+    assert plain["frame bytes"] == 0 and 0 < plain["registers"] <= 32
